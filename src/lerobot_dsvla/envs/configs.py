@@ -1,0 +1,202 @@
+"""The ``libero_perturbed`` env type: LeRobot's LIBERO env under the closed-loop action-perturbation
+protocol.
+
+Every LIBERO option of LeRobot's ``--env.type=libero`` keeps working (suites, task ids, cameras,
+image sizes, control mode, ...). On top of it:
+
+- ``--env.perturb=none|d1|d2|d3`` picks a preset of :data:`PERTURBATION_PRESETS`; each protocol
+  field can be overridden (``--env.perturb_translation_std=0.1``, ...);
+- the default episode horizon is the paper's per suite (:data:`PAPER_HORIZONS`); LIBERO's 10
+  settle steps run inside ``reset`` and stay outside it;
+- ``--env.assets_dir`` points hf-libero at a local copy of the LIBERO assets (no Hub needed);
+- ``--env.record_dir`` writes one JSON line per episode (executed actions, timings, success step,
+  end-effector path) for the benchmark report, without touching LeRobot's eval loop.
+"""
+
+from __future__ import annotations
+
+import os
+from collections import defaultdict
+from dataclasses import dataclass
+from functools import partial
+from pathlib import Path
+from typing import Any
+
+import gymnasium as gym
+from lerobot.envs.configs import EnvConfig, LiberoEnv
+
+from lerobot_dsvla.envs.perturbation import PERTURBATION_PRESETS, PerturbationProtocol
+
+# Policy-step horizons of the paper (and starVLA's LIBERO eval); LeRobot uses 280 for spatial.
+PAPER_HORIZONS: dict[str, int] = {
+    "libero_spatial": 220,
+    "libero_object": 280,
+    "libero_goal": 300,
+    "libero_10": 520,
+}
+DEFAULT_HORIZON = 520
+
+
+@EnvConfig.register_subclass("libero_perturbed")
+@dataclass
+class LiberoPerturbedEnvConfig(LiberoEnv):
+    """LeRobot's LIBERO env config plus the action-perturbation protocol.
+
+    Args:
+        perturb: Perturbation level: "none", "d1", "d2" or "d3".
+        perturb_start: Override of the window's first policy step.
+        perturb_length: Override of the window's length in policy steps.
+        perturb_translation_std: Override of the Gaussian noise std on action dims 0-2.
+        perturb_rotation_std: Override of the Gaussian noise std on action dims 3-5.
+        perturb_translation_override: Override of the translation command written into dims 0-2.
+        perturb_override_steps: Override of how many window steps get that translation.
+        perturb_gripper_mode: Override of the gripper rule: "none", "flip" or "close".
+        perturb_gripper_steps: Override of how many window steps the gripper rule lasts.
+        perturb_seed: Base seed of the perturbation's private generator.
+        assets_dir: Folder with the LIBERO assets (else ``$LEROBOT_DSVLA_LIBERO_ASSETS``, else
+            hf-libero's own Hub download).
+        record_dir: Folder for per-episode records; None records nothing.
+    """
+
+    perturb: str = "none"
+    perturb_start: int | None = None
+    perturb_length: int | None = None
+    perturb_translation_std: float | None = None
+    perturb_rotation_std: float | None = None
+    perturb_translation_override: list[float] | None = None
+    perturb_override_steps: int | None = None
+    perturb_gripper_mode: str | None = None
+    perturb_gripper_steps: int | None = None
+    perturb_seed: int = 0
+    assets_dir: str | None = None
+    record_dir: str | None = None
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        # Builds and validates the protocol now, so a bad level or value fails before any sim starts.
+        protocol = self.protocol
+        for suite in self.suites:
+            protocol.validate_horizon(self.horizon_for(suite))
+
+    @property
+    def suites(self) -> list[str]:
+        return [s.strip() for s in str(self.task).split(",") if s.strip()]
+
+    @property
+    def protocol(self) -> PerturbationProtocol:
+        """The perturbation protocol: the preset of ``perturb`` with the CLI overrides applied."""
+        if self.perturb not in PERTURBATION_PRESETS:
+            raise ValueError(
+                f"Unknown perturbation level --env.perturb={self.perturb!r}; "
+                f"choose one of {sorted(PERTURBATION_PRESETS)}."
+            )
+        overrides: dict[str, Any] = {
+            "start": self.perturb_start,
+            "length": self.perturb_length,
+            "translation_std": self.perturb_translation_std,
+            "rotation_std": self.perturb_rotation_std,
+            "translation_override": (
+                tuple(self.perturb_translation_override)
+                if self.perturb_translation_override is not None
+                else None
+            ),
+            "override_steps": self.perturb_override_steps,
+            "gripper_mode": self.perturb_gripper_mode,
+            "gripper_steps": self.perturb_gripper_steps,
+        }
+        changes = {k: v for k, v in overrides.items() if v is not None}
+        changes["seed"] = self.perturb_seed
+        return PerturbationProtocol.from_level(self.perturb, **changes)
+
+    def horizon_for(self, suite: str) -> int:
+        """Policy-step horizon of ``suite``: ``episode_length`` if set, else the paper's."""
+        if self.episode_length is not None:
+            return self.episode_length
+        return PAPER_HORIZONS.get(suite, DEFAULT_HORIZON)
+
+    def create_envs(self, n_envs: int, use_async_envs: bool = False) -> dict[str, dict[int, Any]]:
+        """Build ``{suite: {task_id: vector env}}`` like LeRobot's LIBERO config, each sub-env wrapped
+        with the perturbation (and, if asked, the episode recorder)."""
+        from lerobot_dsvla.envs.libero_setup import prepare_libero
+
+        prepare_libero(self.assets_dir)
+        # Imported only now: importing LeRobot's LIBERO module imports hf-libero.
+        from lerobot.envs.libero import _get_suite, _make_env_fns, _select_task_ids
+        from lerobot.envs.utils import _LazyAsyncVectorEnv, parse_camera_names
+
+        if not isinstance(n_envs, int) or n_envs <= 0:
+            raise ValueError(f"n_envs must be a positive int; got {n_envs}.")
+        gym_kwargs = dict(self.gym_kwargs)
+        task_ids_filter = gym_kwargs.pop("task_ids", None)
+        camera_names = parse_camera_names(self.camera_name)
+        protocol = self.protocol
+
+        out: dict[str, dict[int, Any]] = defaultdict(dict)
+        for suite_name in self.suites:
+            suite = _get_suite(suite_name)
+            selected = _select_task_ids(len(suite.tasks), task_ids_filter)
+            if not selected:
+                raise ValueError(f"No tasks selected for suite {suite_name!r} (it has {len(suite.tasks)}).")
+            horizon = self.horizon_for(suite_name)
+            for task_id in selected:
+                base_fns = _make_env_fns(
+                    suite=suite,
+                    suite_name=suite_name,
+                    task_id=task_id,
+                    n_envs=n_envs,
+                    camera_names=camera_names,
+                    episode_length=horizon,
+                    init_states=self.init_states,
+                    gym_kwargs=gym_kwargs,
+                    control_mode=self.control_mode,
+                    camera_name_mapping=self.camera_name_mapping,
+                    is_libero_plus=self.is_libero_plus,
+                )
+                fns = [
+                    partial(
+                        _make_wrapped_env,
+                        base_fn,
+                        protocol=protocol,
+                        horizon=horizon,
+                        assets_dir=self.assets_dir,
+                        record_dir=self.record_dir,
+                        suite=suite_name,
+                        task_id=task_id,
+                        level=self.perturb,
+                        env_index=env_index,
+                    )
+                    for env_index, base_fn in enumerate(base_fns)
+                ]
+                if use_async_envs:
+                    out[suite_name][task_id] = _LazyAsyncVectorEnv(fns)
+                else:
+                    out[suite_name][task_id] = gym.vector.SyncVectorEnv(
+                        fns, autoreset_mode=gym.vector.AutoresetMode.NEXT_STEP
+                    )
+        return {suite: dict(tasks) for suite, tasks in out.items()}
+
+
+def _make_wrapped_env(
+    base_fn: Any,
+    *,
+    protocol: PerturbationProtocol,
+    horizon: int,
+    assets_dir: str | None,
+    record_dir: str | None,
+    suite: str,
+    task_id: int,
+    level: str,
+    env_index: int,
+) -> gym.Env:
+    """Create one LIBERO sub-env with its wrappers; runs in the worker process for async envs."""
+    from lerobot_dsvla.envs.libero_setup import prepare_libero
+    from lerobot_dsvla.envs.perturbation import ActionPerturbationWrapper
+
+    prepare_libero(assets_dir)
+    env: gym.Env = ActionPerturbationWrapper(base_fn(), protocol, horizon=horizon)
+    if record_dir is not None:
+        from lerobot_dsvla.envs.recording import EpisodeRecorderWrapper
+
+        path = Path(record_dir) / f"episodes-{suite}-task{task_id}-env{env_index}-pid{os.getpid()}.jsonl"
+        env = EpisodeRecorderWrapper(env, path, suite=suite, task_id=task_id, level=level, env_index=env_index)
+    return env

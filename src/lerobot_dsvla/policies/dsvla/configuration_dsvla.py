@@ -1,0 +1,276 @@
+"""Configuration of the DS-VLA policy (``--policy.type=dsvla``).
+
+Every choice the method leaves open is a field here, with the default this project settled on
+(see the README's "Design decisions" table). The config imports nothing heavy, so LeRobot's
+plugin discovery stays fast.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+from lerobot.configs import NormalizationMode, PreTrainedConfig
+from lerobot.configs.types import FeatureType
+from lerobot.optim import AdamWConfig, CosineDecayWithWarmupSchedulerConfig
+from lerobot.utils.constants import ACTION, OBS_IMAGES, OBS_STATE
+
+HEAD_TYPES = ("dendritic", "lif", "mlp")
+STATE_UPDATES = ("overwrite", "integrate")
+DEFAULT_VLM = "Qwen/Qwen2.5-VL-3B-Instruct"
+LIBERO_CAMERAS = (f"{OBS_IMAGES}.image", f"{OBS_IMAGES}.image2")
+
+
+@PreTrainedConfig.register_subclass("dsvla")
+@dataclass
+class DSVLAConfig(PreTrainedConfig):
+    """Configuration class for DS-VLA: a VLM, eight action queries, a state-conditioned FiLM and a
+    dendritic spiking action head, run for two prediction rounds.
+
+    The defaults reproduce the paper's setting on LIBERO (two 224x224 cameras, an 8-d state with a
+    16-step history, 7-d delta actions in chunks of 8). ``configs/policy/`` holds ready-made files
+    for the paper's setting and for a tiny CPU setting.
+
+    Args:
+        n_obs_steps: Must stay 1: the state history is read through ``state_history``.
+        chunk_size: Actions predicted per round; also the number of action queries and of the
+            head's internal steps per round.
+        n_action_steps: Actions executed from each predicted chunk before re-planning. The default 1
+            re-plans every control step, which closed-loop recovery relies on.
+        state_history: Number of past states (current one included) fed to the GRU.
+        vlm_model_name: Hugging Face id or local folder of an image-text-to-text model.
+        vlm_layers: Indices into the VLM's hidden states (``-1`` = last); one cross-attention block
+            per selected layer, applied in the given order.
+        vlm_revision: Optional Hub revision of the VLM.
+        vlm_torch_dtype: dtype the VLM weights are loaded in ("auto", "float32", "bfloat16", ...).
+        trust_remote_code: Let ``transformers`` run code shipped with the VLM. Off unless you opt in.
+        vlm_image_backend: Image-processor backend of the VLM processor ("pil", "torchvision" or
+            "auto" for the processor's default). "pil" is much faster for a few small images.
+        freeze_vlm: Keep the whole VLM fixed.
+        freeze_vision_tower: Keep only the VLM's vision encoder fixed.
+        image_size: Side of the square images given to the VLM.
+        query_dim: Width of the action queries and of the head input.
+        query_num_heads: Attention heads of the query cross-attention.
+        query_mlp_ratio: Hidden width of the query MLP as a multiple of ``query_dim``.
+        gru_hidden_size: Hidden width of the state GRU.
+        gru_num_layers: Layers of the state GRU.
+        film_proj_dim: Width of the FiLM projections ``p_Z`` and ``p_S``.
+        head_type: "dendritic" (DH-LIF, the method), "lif" (one branch per neuron) or "mlp"
+            (OpenVLA-OFT-style regression head), all behind the same backbone, queries and FiLM.
+        head_hidden_size: Neurons per spiking layer.
+        head_num_layers: Spiking layers.
+        head_num_branches: Dendritic branches per neuron (``lif`` forces 1).
+        use_inhibitory_gate: Neuron-wise inhibitory gate; False is the ungated ablation.
+        surrogate_slope: Slope of the fast-sigmoid surrogate gradient.
+        tbptt_steps: Internal steps between gradient detachments of the neuron states.
+        mask_seed: Seed of the fixed dendritic masks (the masks are also saved with the weights).
+        n_rounds: Prediction rounds; the final chunk is the last round's.
+        state_update: How round r's chunk rewrites the state history for round r + 1.
+        integrate_gain: Gain of the ``integrate`` update (normalised state units per normalised
+            action unit).
+        round_loss_weights: Weight of each round's L1 loss.
+        binarize_gripper: Snap the de-normalised gripper command to -1 / +1 (LIBERO's convention).
+        gripper_dim: Index of the gripper command in the action.
+        optimizer_lr: Learning rate of everything but the VLM.
+        optimizer_lr_vlm: Learning rate of the VLM (when it trains).
+    """
+
+    # Input / output structure.
+    n_obs_steps: int = 1
+    chunk_size: int = 8
+    n_action_steps: int = 1
+    state_history: int = 16
+
+    normalization_mapping: dict[str, NormalizationMode] = field(
+        default_factory=lambda: {
+            "VISUAL": NormalizationMode.IDENTITY,
+            "STATE": NormalizationMode.MEAN_STD,
+            "ACTION": NormalizationMode.MIN_MAX,
+        }
+    )
+
+    # Vision-language backbone.
+    vlm_model_name: str = DEFAULT_VLM
+    vlm_layers: list[int] = field(default_factory=lambda: [-1])
+    vlm_revision: str | None = None
+    vlm_torch_dtype: str = "auto"
+    trust_remote_code: bool = False
+    vlm_image_backend: str = "pil"
+    freeze_vlm: bool = False
+    freeze_vision_tower: bool = False
+    image_size: int = 224
+
+    # Action queries.
+    query_dim: int = 768
+    query_num_heads: int = 8
+    query_mlp_ratio: int = 4
+
+    # State encoder and FiLM fusion.
+    gru_hidden_size: int = 64
+    gru_num_layers: int = 2
+    film_proj_dim: int = 256
+
+    # Action head.
+    head_type: str = "dendritic"
+    head_hidden_size: int = 1536
+    head_num_layers: int = 3
+    head_num_branches: int = 2
+    use_inhibitory_gate: bool = True
+    surrogate_slope: float = 25.0
+    tbptt_steps: int = 8
+    mask_seed: int = 0
+
+    # Prediction rounds and loss.
+    n_rounds: int = 2
+    state_update: str = "overwrite"
+    integrate_gain: float = 1.0
+    round_loss_weights: list[float] = field(default_factory=lambda: [1.0, 1.0])
+
+    # Action post-processing.
+    binarize_gripper: bool = True
+    gripper_dim: int = 6
+
+    # Training presets.
+    optimizer_lr: float = 1e-4
+    optimizer_lr_vlm: float = 1e-5
+    optimizer_betas: tuple[float, float] = (0.9, 0.95)
+    optimizer_eps: float = 1e-8
+    optimizer_weight_decay: float = 1e-4
+    optimizer_grad_clip_norm: float = 1.0
+    scheduler_warmup_steps: int = 1_000
+    scheduler_decay_steps: int = 30_000
+    scheduler_decay_lr: float = 2.5e-6
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        if self.n_obs_steps != 1:
+            raise ValueError(
+                f"n_obs_steps must be 1 for DS-VLA (got {self.n_obs_steps}); the state history length "
+                "is set with `state_history`."
+            )
+        if self.chunk_size < 1:
+            raise ValueError(f"chunk_size must be >= 1, got {self.chunk_size}.")
+        if not 1 <= self.n_action_steps <= self.chunk_size:
+            raise ValueError(
+                f"n_action_steps must be between 1 and chunk_size={self.chunk_size}, got {self.n_action_steps}."
+            )
+        if self.state_history < 1:
+            raise ValueError(f"state_history must be >= 1, got {self.state_history}.")
+        if self.head_type not in HEAD_TYPES:
+            raise ValueError(f"head_type must be one of {HEAD_TYPES}, got {self.head_type!r}.")
+        if self.state_update not in STATE_UPDATES:
+            raise ValueError(f"state_update must be one of {STATE_UPDATES}, got {self.state_update!r}.")
+        if self.n_rounds < 1:
+            raise ValueError(f"n_rounds must be >= 1, got {self.n_rounds}.")
+        if len(self.round_loss_weights) != self.n_rounds:
+            raise ValueError(
+                f"round_loss_weights needs one weight per round: n_rounds={self.n_rounds} but "
+                f"{len(self.round_loss_weights)} weights were given ({self.round_loss_weights})."
+            )
+        if any(w < 0 for w in self.round_loss_weights) or sum(self.round_loss_weights) <= 0:
+            raise ValueError(
+                f"round_loss_weights must be non-negative with a positive sum, got {self.round_loss_weights}."
+            )
+        if not self.vlm_layers:
+            raise ValueError("vlm_layers must select at least one hidden layer, e.g. [-1].")
+        if self.query_dim % self.query_num_heads != 0:
+            raise ValueError(
+                f"query_dim={self.query_dim} must be divisible by query_num_heads={self.query_num_heads}."
+            )
+        if self.head_type == "dendritic" and self.head_num_branches < 2:
+            raise ValueError(
+                "A dendritic head needs head_num_branches >= 2; use head_type='lif' for point neurons."
+            )
+        if self.tbptt_steps < 1:
+            raise ValueError(f"tbptt_steps must be >= 1, got {self.tbptt_steps}.")
+        if self.image_size % 28 != 0:
+            raise ValueError(
+                f"image_size must be a multiple of 28 (Qwen-VL patch 14 x merge 2), got {self.image_size}."
+            )
+
+    # ---- LeRobot's policy-config contract ---------------------------------------------------
+
+    @property
+    def observation_delta_indices(self) -> list[int]:
+        # LeRobot applies one list to every observation key, images included. The plugin narrows
+        # the frames loaded for images to the current one (see `lerobot_dsvla.data`); the model
+        # accepts either layout.
+        return list(range(1 - self.state_history, 1))
+
+    def delta_indices_for(self, key: str) -> list[int] | None:
+        """Delta indices for one dataset key (used by the plugin's per-key loader)."""
+        if key == OBS_STATE:
+            return self.observation_delta_indices
+        if key.startswith(OBS_IMAGES):
+            return [0]
+        if key == ACTION:
+            return self.action_delta_indices
+        return None
+
+    @property
+    def action_delta_indices(self) -> list[int]:
+        return list(range(self.chunk_size))
+
+    @property
+    def reward_delta_indices(self) -> None:
+        return None
+
+    def get_optimizer_preset(self) -> AdamWConfig:
+        return AdamWConfig(
+            lr=self.optimizer_lr,
+            betas=self.optimizer_betas,
+            eps=self.optimizer_eps,
+            weight_decay=self.optimizer_weight_decay,
+            grad_clip_norm=self.optimizer_grad_clip_norm,
+        )
+
+    def get_scheduler_preset(self) -> CosineDecayWithWarmupSchedulerConfig:
+        return CosineDecayWithWarmupSchedulerConfig(
+            peak_lr=self.optimizer_lr,
+            decay_lr=self.scheduler_decay_lr,
+            num_warmup_steps=self.scheduler_warmup_steps,
+            num_decay_steps=self.scheduler_decay_steps,
+        )
+
+    def validate_features(self) -> None:
+        """Check that the dataset or env provides what DS-VLA reads.
+
+        Raises:
+            ValueError: If a camera, the state or the action is missing or has the wrong size.
+        """
+        images = [k for k, f in self.input_features.items() if f.type is FeatureType.VISUAL]
+        if not images:
+            raise ValueError(
+                "DS-VLA needs at least one camera input (a feature of type VISUAL such as "
+                f"{LIBERO_CAMERAS[0]!r}); the input features are {sorted(self.input_features)}. "
+                "Map your camera keys with --rename_map if they are named differently."
+            )
+        if OBS_STATE not in self.input_features:
+            raise ValueError(
+                f"DS-VLA needs the robot state {OBS_STATE!r} as input; the input features are "
+                f"{sorted(self.input_features)}."
+            )
+        if ACTION not in self.output_features:
+            raise ValueError(f"DS-VLA needs an {ACTION!r} output feature; got {sorted(self.output_features)}.")
+        state_dim = self.input_features[OBS_STATE].shape[-1]
+        action_dim = self.output_features[ACTION].shape[-1]
+        if self.state_update == "overwrite" and state_dim < action_dim:
+            raise ValueError(
+                f"state_update='overwrite' writes the {action_dim} action dims into the first state dims "
+                f"(keeping the rest), so it needs state_dim >= action_dim; got state_dim={state_dim}, "
+                f"action_dim={action_dim}. Use --policy.state_update=integrate or a larger state."
+            )
+        if not 0 <= self.gripper_dim < action_dim:
+            raise ValueError(f"gripper_dim={self.gripper_dim} is outside the action's {action_dim} dims.")
+
+    @property
+    def camera_keys(self) -> list[str]:
+        """Camera feature keys in a fixed order (LIBERO's agent view first, then the wrist)."""
+        return sorted(k for k, f in self.input_features.items() if f.type is FeatureType.VISUAL)
+
+    @property
+    def state_dim(self) -> int:
+        return self.input_features[OBS_STATE].shape[-1]
+
+    @property
+    def action_dim(self) -> int:
+        return self.output_features[ACTION].shape[-1]

@@ -1,0 +1,348 @@
+"""DS-VLA policy: VLM features, action queries, state-conditioned FiLM and a dendritic spiking head.
+
+One prediction runs ``n_rounds`` rounds. Round ``r`` encodes the state history ``S_r`` with a GRU,
+modulates the action queries with it, and lets the head run one internal step per query, giving an
+action chunk ``A_r``. ``S_{r+1} = U(A_r, S_r)`` feeds the next round; the head's neuron states carry
+over (no reset) with gradients cut at the round boundary. The last round's chunk is the output.
+
+Use through LeRobot's CLIs (``lerobot-train --policy.type=dsvla``,
+``lerobot-eval --policy.path=...``) or directly::
+
+    policy = DSVLAPolicy.from_pretrained("path/or/hub-id")
+    action = policy.select_action(batch)  # batch after the saved preprocessor
+"""
+
+from __future__ import annotations
+
+import os
+from collections import deque
+from pathlib import Path
+from typing import Any
+
+import torch
+from lerobot.configs import PreTrainedConfig
+from lerobot.policies.pretrained import PreTrainedPolicy
+from lerobot.utils.constants import ACTION, OBS_STATE
+from torch import Tensor, nn
+
+from lerobot_dsvla.policies.dsvla.action_heads import HeadState, build_action_head
+from lerobot_dsvla.policies.dsvla.configuration_dsvla import DSVLAConfig
+from lerobot_dsvla.policies.dsvla.fusion import ActionQueryExtractor, GatedFiLM, StateHistoryEncoder
+from lerobot_dsvla.policies.dsvla.vlm_backbone import VLMBackbone, load_vlm, save_vlm_files
+
+BUNDLED_VLM_DIR = "vlm"
+ACTION_PAD_KEY = f"{ACTION}_is_pad"
+
+
+def update_state_history(
+    actions: Tensor, states: Tensor, mode: str, gain: float = 1.0
+) -> Tensor:
+    """The state update ``U`` between prediction rounds.
+
+    Args:
+        actions: The round's chunk ``[B, T, A]`` (normalised).
+        states: The round's state history ``[B, H, S]`` (normalised), oldest first.
+        mode: ``"overwrite"``: a zero history whose first ``min(T, H)`` rows hold the actions in
+            dims ``0..A-1`` and keep the old values of the remaining dims (LIBERO: the gripper).
+            ``"integrate"``: the history shifted by ``T`` with predicted rows appended, each the last
+            state plus ``gain`` times the running sum of the non-gripper action dims.
+        gain: Scale of the ``integrate`` update.
+
+    Returns:
+        The next round's history ``[B, H, S]``.
+    """
+    batch, horizon, state_dim = states.shape
+    chunk, action_dim = actions.shape[1], actions.shape[2]
+    if mode == "overwrite":
+        rows = min(chunk, horizon)
+        dims = min(action_dim, state_dim)
+        new = torch.zeros_like(states)
+        new[:, :rows, :dims] = actions[:, :rows, :dims].to(states.dtype)
+        new[:, :rows, dims:] = states[:, :rows, dims:]
+        return new
+    if mode == "integrate":
+        dims = min(action_dim - 1, state_dim)
+        last = states[:, -1:, :].expand(batch, chunk, state_dim).clone()
+        last[..., :dims] = last[..., :dims] + gain * torch.cumsum(actions[..., :dims].to(states.dtype), dim=1)
+        return torch.cat([states, last], dim=1)[:, -horizon:]
+    raise ValueError(f"Unknown state_update {mode!r}; use 'overwrite' or 'integrate'.")
+
+
+class DSVLAModel(nn.Module):
+    """The network: VLM -> action queries -> (GRU state, gated FiLM) -> action head, per round."""
+
+    def __init__(self, config: DSVLAConfig, vlm: nn.Module, processor: Any) -> None:
+        super().__init__()
+        self.config = config
+        self.vlm = VLMBackbone(vlm, processor, config.vlm_layers, config.image_size)
+        self.vlm.freeze(config.freeze_vlm, config.freeze_vision_tower)
+        self.queries = ActionQueryExtractor(
+            num_queries=config.chunk_size,
+            dim=config.query_dim,
+            kv_dim=self.vlm.hidden_size,
+            num_layers=len(config.vlm_layers),
+            num_heads=config.query_num_heads,
+            mlp_ratio=config.query_mlp_ratio,
+        )
+        self.state_encoder = StateHistoryEncoder(config.state_dim, config.gru_hidden_size, config.gru_num_layers)
+        self.film = GatedFiLM(config.query_dim, config.gru_hidden_size, config.film_proj_dim)
+        self.action_head = build_action_head(
+            head_type=config.head_type,
+            in_features=config.query_dim,
+            hidden_size=config.head_hidden_size,
+            num_layers=config.head_num_layers,
+            action_dim=config.action_dim,
+            use_inhibitory_gate=config.use_inhibitory_gate,
+            surrogate_slope=config.surrogate_slope,
+            tbptt_steps=config.tbptt_steps,
+            mask_seed=config.mask_seed,
+        )
+
+    def encode(self, images: list[Tensor], instructions: list[str]) -> Tensor:
+        """Action-query features ``Z`` ``[B, chunk_size, query_dim]`` from cameras and instruction."""
+        hidden, mask = self.vlm(images, instructions)
+        return self.queries(hidden, mask)
+
+    def forward(
+        self, features: Tensor, states: Tensor, record_dynamics: bool = False
+    ) -> tuple[list[Tensor], list[dict[str, Tensor]]]:
+        """Run the prediction rounds.
+
+        Args:
+            features: ``Z`` ``[B, chunk_size, query_dim]``.
+            states: Normalised state history ``[B, state_history, state_dim]``, oldest first.
+            record_dynamics: Also return the head's per-round diagnostics.
+
+        Returns:
+            One chunk ``[B, chunk_size, action_dim]`` per round, and per-round dynamics (empty
+            dicts unless requested or for the MLP head).
+        """
+        chunks: list[Tensor] = []
+        dynamics: list[dict[str, Tensor]] = []
+        head_state: HeadState | None = None
+        for round_index in range(self.config.n_rounds):
+            modulated = self.film(features, self.state_encoder(states))
+            out = self.action_head(modulated, head_state, record_dynamics=record_dynamics)
+            chunks.append(out.actions)
+            dynamics.append(out.dynamics or {})
+            head_state = out.state
+            if round_index + 1 < self.config.n_rounds:
+                # Round r + 1 conditions on round r's chunk as data, not as a gradient path, in line
+                # with the TBPTT cut of the neuron states at the same boundary.
+                states = update_state_history(
+                    out.actions.detach(), states, self.config.state_update, self.config.integrate_gain
+                )
+        return chunks, dynamics
+
+
+class DSVLAPolicy(PreTrainedPolicy):
+    """DS-VLA as a LeRobot policy.
+
+    Args:
+        config: The policy config; its input/output features must already be set (LeRobot's
+            ``make_policy`` does it from the dataset or env).
+        dataset_stats: Unused by the model (normalisation lives in the processors); accepted for
+            LeRobot's factory.
+        bundled_vlm_dir: Folder with the VLM's config and processor saved next to a checkpoint; the
+            weights then come from the checkpoint instead of a download.
+    """
+
+    config_class = DSVLAConfig
+    name = "dsvla"
+
+    def __init__(
+        self,
+        config: DSVLAConfig,
+        dataset_stats: dict[str, dict[str, Tensor]] | None = None,
+        bundled_vlm_dir: str | Path | None = None,
+        **kwargs: Any,
+    ) -> None:
+        super().__init__(config)
+        config.validate_features()
+        self.config = config
+        source = str(bundled_vlm_dir) if bundled_vlm_dir is not None else config.vlm_model_name
+        vlm, processor = load_vlm(
+            source,
+            revision=None if bundled_vlm_dir is not None else config.vlm_revision,
+            torch_dtype=config.vlm_torch_dtype,
+            trust_remote_code=config.trust_remote_code,
+            weights=bundled_vlm_dir is None,
+            image_backend=config.vlm_image_backend,
+        )
+        self.model = DSVLAModel(config, vlm, processor)
+        self.record_dynamics = False
+        self.last_dynamics: list[dict[str, Tensor]] = []
+        self.reset()
+
+    # ---- checkpoints ----------------------------------------------------------------------
+
+    def _save_pretrained(self, save_directory: Path, state_dict: dict[str, Tensor] | None = None) -> None:
+        super()._save_pretrained(save_directory, state_dict)
+        save_vlm_files(self.model.vlm.model, self.model.vlm.processor, Path(save_directory) / BUNDLED_VLM_DIR)
+
+    @classmethod
+    def from_pretrained(
+        cls,
+        pretrained_name_or_path: str | Path,
+        *,
+        config: PreTrainedConfig | None = None,
+        revision: str | None = None,
+        cache_dir: str | Path | None = None,
+        local_files_only: bool = False,
+        token: str | bool | None = None,
+        **kwargs: Any,
+    ) -> DSVLAPolicy:
+        """Load a checkpoint (local folder or Hub id), rebuilding the VLM from the files bundled with
+        it so that only the checkpoint itself needs to be reachable."""
+        hub = {"revision": revision, "cache_dir": cache_dir, "local_files_only": local_files_only, "token": token}
+        if config is None:
+            config = PreTrainedConfig.from_pretrained(pretrained_name_or_path, **hub)
+        bundled = _bundled_vlm_dir(pretrained_name_or_path, **hub)
+        return super().from_pretrained(
+            pretrained_name_or_path, config=config, bundled_vlm_dir=bundled, **hub, **kwargs
+        )
+
+    # ---- training ---------------------------------------------------------------------------
+
+    def get_optim_params(self) -> list[dict[str, Any]]:
+        """Two parameter groups: the VLM at ``optimizer_lr_vlm``, everything else at the preset lr."""
+        vlm_params = [p for p in self.model.vlm.parameters() if p.requires_grad]
+        vlm_ids = {id(p) for p in self.model.vlm.parameters()}
+        other = [p for p in self.parameters() if p.requires_grad and id(p) not in vlm_ids]
+        groups: list[dict[str, Any]] = [{"params": other}]
+        if vlm_params:
+            groups.append({"params": vlm_params, "lr": self.config.optimizer_lr_vlm})
+        return groups
+
+    def forward(self, batch: dict[str, Any]) -> tuple[Tensor, dict[str, float]]:
+        """L1 loss of every round's chunk against the ground-truth chunk (padding masked)."""
+        if ACTION not in batch:
+            raise KeyError(f"Training batch has no {ACTION!r} key; got {sorted(batch)}.")
+        target = batch[ACTION]
+        if target.ndim == 2:
+            target = target.unsqueeze(1)
+        if target.shape[-1] != self.config.action_dim:
+            raise ValueError(
+                f"Actions have {target.shape[-1]} dims but the policy was built for {self.config.action_dim}."
+            )
+        if target.shape[1] != self.config.chunk_size:
+            raise ValueError(
+                f"Expected action chunks of {self.config.chunk_size} steps, got {target.shape[1]}: the dataset "
+                "must load `action_delta_indices` (LeRobot does this from the config)."
+            )
+        chunks, _ = self.model(self._encode(batch), self._state_history(batch))
+        valid = torch.ones(target.shape[:2], dtype=target.dtype, device=target.device)
+        if ACTION_PAD_KEY in batch:
+            valid = (~batch[ACTION_PAD_KEY].bool()).to(target.dtype)
+        denom = valid.sum().clamp_min(1.0) * target.shape[-1]
+        loss = target.new_zeros(())
+        info: dict[str, float] = {}
+        for round_index, (weight, chunk) in enumerate(zip(self.config.round_loss_weights, chunks, strict=True)):
+            round_loss = ((chunk - target).abs() * valid.unsqueeze(-1)).sum() / denom
+            info[f"l1_round{round_index}"] = round_loss.item()
+            loss = loss + weight * round_loss
+        return loss, info
+
+    # ---- inference --------------------------------------------------------------------------
+
+    def reset(self) -> None:
+        """Clear the state history and the action queue (call at every episode start)."""
+        self._state_queue: deque[Tensor] = deque(maxlen=self.config.state_history)
+        self._action_queue: deque[Tensor] = deque(maxlen=self.config.n_action_steps)
+
+    @torch.no_grad()
+    def predict_action_chunk(self, batch: dict[str, Any]) -> Tensor:
+        """Predict the final round's chunk ``[B, chunk_size, action_dim]`` (normalised)."""
+        self.eval()
+        chunks, dynamics = self.model(
+            self._encode(batch), self._state_history(batch), record_dynamics=self.record_dynamics
+        )
+        if self.record_dynamics:
+            self.last_dynamics = dynamics
+        return chunks[-1]
+
+    @torch.no_grad()
+    def select_action(self, batch: dict[str, Any]) -> Tensor:
+        """Next action ``[B, action_dim]`` (normalised), re-planning every ``n_action_steps`` steps.
+
+        The state history is kept here: each call appends the current state, and an episode's first
+        call fills the history with copies of its first state.
+        """
+        self.eval()
+        state = batch[OBS_STATE]
+        if state.ndim == 3:  # Already a history (e.g. replayed from a dataset): keep the last state.
+            state = state[:, -1]
+        if not self._state_queue:
+            self._state_queue.extend(state for _ in range(self.config.state_history))
+        else:
+            self._state_queue.append(state)
+        if not self._action_queue:
+            history = dict(batch)
+            history[OBS_STATE] = torch.stack(list(self._state_queue), dim=1)
+            chunk = self.predict_action_chunk(history)
+            self._action_queue.extend(chunk[:, : self.config.n_action_steps].transpose(0, 1))
+        return self._action_queue.popleft()
+
+    # ---- inputs -----------------------------------------------------------------------------
+
+    def _encode(self, batch: dict[str, Any]) -> Tensor:
+        images = []
+        for key in self.config.camera_keys:
+            if key not in batch:
+                raise KeyError(
+                    f"Camera {key!r} is missing from the batch (it has {sorted(k for k in batch if 'image' in k)}). "
+                    "The policy was trained with cameras "
+                    f"{self.config.camera_keys}; map yours with --rename_map."
+                )
+            image = batch[key]
+            if image.ndim == 5:  # [B, T, C, H, W] when every observation key got the state history.
+                image = image[:, -1]
+            images.append(image)
+        tasks = batch.get("task")
+        if tasks is None:
+            raise KeyError("The batch has no 'task' (language instruction); LeRobot's datasets and envs add it.")
+        if isinstance(tasks, str):
+            tasks = [tasks]
+        return self.model.encode(images, list(tasks))
+
+    def _state_history(self, batch: dict[str, Any]) -> Tensor:
+        if OBS_STATE not in batch:
+            raise KeyError(f"The batch has no {OBS_STATE!r}; got {sorted(batch)}.")
+        states = batch[OBS_STATE]
+        if states.shape[-1] != self.config.state_dim:
+            raise ValueError(
+                f"{OBS_STATE} has {states.shape[-1]} dims but the policy was built for {self.config.state_dim} "
+                "(LeRobot's LIBERO state: eef position 3, axis-angle 3, gripper 2)."
+            )
+        if states.ndim == 2:
+            states = states.unsqueeze(1)
+        history = self.config.state_history
+        if states.shape[1] < history:  # Pad with the oldest state, as at an episode start.
+            pad = states[:, :1].expand(-1, history - states.shape[1], -1)
+            states = torch.cat([pad, states], dim=1)
+        return states[:, -history:].float()
+
+
+def _bundled_vlm_dir(pretrained_name_or_path: str | Path, **hub: Any) -> Path | None:
+    """The ``vlm/`` folder of a local or Hub checkpoint, if it has one."""
+    path = Path(pretrained_name_or_path)
+    if path.is_dir():
+        bundled = path / BUNDLED_VLM_DIR
+        return bundled if (bundled / "config.json").is_file() else None
+    if os.path.exists(str(pretrained_name_or_path)):
+        return None
+    from huggingface_hub import snapshot_download
+
+    try:
+        root = snapshot_download(
+            repo_id=str(pretrained_name_or_path),
+            allow_patterns=[f"{BUNDLED_VLM_DIR}/*"],
+            revision=hub.get("revision"),
+            cache_dir=hub.get("cache_dir"),
+            local_files_only=hub.get("local_files_only", False),
+            token=hub.get("token"),
+        )
+    except Exception:  # noqa: BLE001 - an older checkpoint without vlm/ falls back to the VLM id.
+        return None
+    bundled = Path(root) / BUNDLED_VLM_DIR
+    return bundled if (bundled / "config.json").is_file() else None
