@@ -3,7 +3,7 @@
 Importing this package registers, with LeRobot's config registries:
 
 - the policy type ``dsvla`` (:class:`DSVLAConfig`, :class:`DSVLAPolicy`,
-  :func:`make_dsvla_pre_post_processors`);
+  :func:`make_dsvla_pre_post_processors`) and its gripper post-processing step;
 - the env type ``libero_perturbed`` (LeRobot's LIBERO env plus the closed-loop
   action-perturbation protocol).
 
@@ -13,12 +13,17 @@ discovery stays cheap.
 
 from typing import TYPE_CHECKING, Any
 
+from lerobot_dsvla.data import install_per_key_delta_timestamps
 from lerobot_dsvla.envs.configs import LiberoPerturbedEnvConfig
 from lerobot_dsvla.policies.dsvla.configuration_dsvla import DSVLAConfig
+from lerobot_dsvla.policies.dsvla.processor_dsvla import BinarizeGripperStep, make_dsvla_pre_post_processors
+
+install_per_key_delta_timestamps()
 
 __version__ = "0.1.0"
 
 __all__ = [
+    "BinarizeGripperStep",
     "DSVLAConfig",
     "DSVLAPolicy",
     "LiberoPerturbedEnvConfig",
@@ -27,7 +32,6 @@ __all__ = [
 
 if TYPE_CHECKING:
     from lerobot_dsvla.policies.dsvla.modeling_dsvla import DSVLAPolicy
-    from lerobot_dsvla.policies.dsvla.processor_dsvla import make_dsvla_pre_post_processors
 
 
 def __getattr__(name: str) -> Any:
@@ -35,8 +39,4 @@ def __getattr__(name: str) -> Any:
         from lerobot_dsvla.policies.dsvla.modeling_dsvla import DSVLAPolicy
 
         return DSVLAPolicy
-    if name == "make_dsvla_pre_post_processors":
-        from lerobot_dsvla.policies.dsvla.processor_dsvla import make_dsvla_pre_post_processors
-
-        return make_dsvla_pre_post_processors
     raise AttributeError(f"module 'lerobot_dsvla' has no attribute {name!r}")

@@ -198,5 +198,7 @@ def _make_wrapped_env(
         from lerobot_dsvla.envs.recording import EpisodeRecorderWrapper
 
         path = Path(record_dir) / f"episodes-{suite}-task{task_id}-env{env_index}-pid{os.getpid()}.jsonl"
-        env = EpisodeRecorderWrapper(env, path, suite=suite, task_id=task_id, level=level, env_index=env_index)
+        env = EpisodeRecorderWrapper(
+            env, path, suite=suite, task_id=task_id, level=level, env_index=env_index
+        )
     return env

@@ -250,7 +250,9 @@ class DSVLAConfig(PreTrainedConfig):
                 f"{sorted(self.input_features)}."
             )
         if ACTION not in self.output_features:
-            raise ValueError(f"DS-VLA needs an {ACTION!r} output feature; got {sorted(self.output_features)}.")
+            raise ValueError(
+                f"DS-VLA needs an {ACTION!r} output feature; got {sorted(self.output_features)}."
+            )
         state_dim = self.input_features[OBS_STATE].shape[-1]
         action_dim = self.output_features[ACTION].shape[-1]
         if self.state_update == "overwrite" and state_dim < action_dim:

@@ -90,7 +90,9 @@ class StateHistoryEncoder(nn.Module):
 
 
 def _film_mlp(in_dim: int, out_dim: int) -> nn.Sequential:
-    return nn.Sequential(nn.LayerNorm(in_dim), nn.Linear(in_dim, in_dim), nn.ReLU(), nn.Linear(in_dim, out_dim))
+    return nn.Sequential(
+        nn.LayerNorm(in_dim), nn.Linear(in_dim, in_dim), nn.ReLU(), nn.Linear(in_dim, out_dim)
+    )
 
 
 class GatedFiLM(nn.Module):

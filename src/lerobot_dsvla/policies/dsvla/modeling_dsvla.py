@@ -34,9 +34,7 @@ BUNDLED_VLM_DIR = "vlm"
 ACTION_PAD_KEY = f"{ACTION}_is_pad"
 
 
-def update_state_history(
-    actions: Tensor, states: Tensor, mode: str, gain: float = 1.0
-) -> Tensor:
+def update_state_history(actions: Tensor, states: Tensor, mode: str, gain: float = 1.0) -> Tensor:
     """The state update ``U`` between prediction rounds.
 
     Args:
@@ -84,7 +82,9 @@ class DSVLAModel(nn.Module):
             num_heads=config.query_num_heads,
             mlp_ratio=config.query_mlp_ratio,
         )
-        self.state_encoder = StateHistoryEncoder(config.state_dim, config.gru_hidden_size, config.gru_num_layers)
+        self.state_encoder = StateHistoryEncoder(
+            config.state_dim, config.gru_hidden_size, config.gru_num_layers
+        )
         self.film = GatedFiLM(config.query_dim, config.gru_hidden_size, config.film_proj_dim)
         self.action_head = build_action_head(
             head_type=config.head_type,
@@ -194,7 +194,12 @@ class DSVLAPolicy(PreTrainedPolicy):
     ) -> DSVLAPolicy:
         """Load a checkpoint (local folder or Hub id), rebuilding the VLM from the files bundled with
         it so that only the checkpoint itself needs to be reachable."""
-        hub = {"revision": revision, "cache_dir": cache_dir, "local_files_only": local_files_only, "token": token}
+        hub = {
+            "revision": revision,
+            "cache_dir": cache_dir,
+            "local_files_only": local_files_only,
+            "token": token,
+        }
         if config is None:
             config = PreTrainedConfig.from_pretrained(pretrained_name_or_path, **hub)
         bundled = _bundled_vlm_dir(pretrained_name_or_path, **hub)
@@ -237,7 +242,9 @@ class DSVLAPolicy(PreTrainedPolicy):
         denom = valid.sum().clamp_min(1.0) * target.shape[-1]
         loss = target.new_zeros(())
         info: dict[str, float] = {}
-        for round_index, (weight, chunk) in enumerate(zip(self.config.round_loss_weights, chunks, strict=True)):
+        for round_index, (weight, chunk) in enumerate(
+            zip(self.config.round_loss_weights, chunks, strict=True)
+        ):
             round_loss = ((chunk - target).abs() * valid.unsqueeze(-1)).sum() / denom
             info[f"l1_round{round_index}"] = round_loss.item()
             loss = loss + weight * round_loss
@@ -300,7 +307,9 @@ class DSVLAPolicy(PreTrainedPolicy):
             images.append(image)
         tasks = batch.get("task")
         if tasks is None:
-            raise KeyError("The batch has no 'task' (language instruction); LeRobot's datasets and envs add it.")
+            raise KeyError(
+                "The batch has no 'task' (language instruction); LeRobot's datasets and envs add it."
+            )
         if isinstance(tasks, str):
             tasks = [tasks]
         return self.model.encode(images, list(tasks))

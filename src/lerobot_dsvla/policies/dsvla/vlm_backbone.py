@@ -128,7 +128,7 @@ class VLMBackbone(nn.Module):
         self.layers = list(layers)
         self.image_size = image_size
         _patch_convs_as_matmul(model)
-        num_states = int(getattr(getattr(model.config, "text_config", None) or model.config, "num_hidden_layers"))
+        num_states = int((getattr(model.config, "text_config", None) or model.config).num_hidden_layers)
         for layer in self.layers:
             if not -(num_states + 1) <= layer <= num_states:
                 raise ValueError(
@@ -232,7 +232,9 @@ def _patch_convs_as_matmul(model: nn.Module) -> None:
         def forward(x: Tensor, conv: nn.Conv3d = module) -> Tensor:
             if tuple(x.shape[2:]) != tuple(conv.kernel_size):
                 return nn.Conv3d.forward(conv, x)
-            out = nn.functional.linear(x.reshape(x.shape[0], -1), conv.weight.reshape(conv.out_channels, -1), conv.bias)
+            out = nn.functional.linear(
+                x.reshape(x.shape[0], -1), conv.weight.reshape(conv.out_channels, -1), conv.bias
+            )
             return out.view(x.shape[0], conv.out_channels, 1, 1, 1)
 
         module.forward = forward

@@ -1,0 +1,229 @@
+"""Report figures (matplotlib, Agg canvas, PNG). Only analysis code imports this module.
+
+Each function returns the written path, or None after logging why the plot was skipped (missing
+data never raises). Figures use matplotlib's object API with an Agg canvas, so no global backend is
+switched and nothing opens a window.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+from collections.abc import Mapping, Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from matplotlib.backends.backend_agg import FigureCanvasAgg
+from matplotlib.figure import Figure
+
+from lerobot_dsvla.analysis.records import level_order, suite_order
+
+logger = logging.getLogger(__name__)
+
+ACTION_TO_METRES = 0.05
+"""LIBERO's controller moves the goal about 5 cm per unit of translation command."""
+
+
+def _figure(width: float, height: float) -> Figure:
+    fig = Figure(figsize=(width, height), layout="constrained")
+    FigureCanvasAgg(fig)
+    return fig
+
+
+def _save(fig: Figure, path: Path) -> Path:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=120, format="png")
+    return path
+
+
+def _finite(x: float | None) -> bool:
+    return x is not None and not math.isnan(x)
+
+
+def plot_success_vs_difficulty(averages: Mapping[str, Mapping[str, float]], path: Path) -> Path | None:
+    """One line per policy: average SR (%) over the levels none, d1, d2, d3 (Fig. 5).
+
+    Args:
+        averages: ``{policy: {level: average SR}}``.
+        path: PNG to write.
+    """
+    levels = sorted({lv for by_level in averages.values() for lv in by_level}, key=level_order)
+    if not averages or len(levels) < 2:
+        logger.info("success_vs_difficulty: fewer than two levels evaluated; plot skipped.")
+        return None
+    fig = _figure(6, 4)
+    ax = fig.subplots()
+    x = np.arange(len(levels))
+    for policy, by_level in sorted(averages.items()):
+        y = [by_level.get(lv, float("nan")) for lv in levels]
+        ax.plot(x, y, marker="o", label=policy)
+        for xi, yi in zip(x, y, strict=True):
+            if _finite(yi):
+                ax.annotate(
+                    f"{yi:.1f}", (xi, yi), textcoords="offset points", xytext=(0, 6), ha="center", fontsize=8
+                )
+    ax.set_xticks(x, [lv.upper() if lv != "none" else "clean" for lv in levels])
+    ax.set_xlabel("perturbation difficulty")
+    ax.set_ylabel("average success rate (%)")
+    ax.set_ylim(0, 105)
+    ax.grid(alpha=0.3)
+    ax.legend()
+    return _save(fig, path)
+
+
+def plot_suite_bars(table: Mapping[str, Mapping[str, Mapping[str, float]]], path: Path) -> Path | None:
+    """Grouped bars: per suite, one bar per (policy, level).
+
+    Args:
+        table: ``{policy: {level: {suite: SR}}}``.
+        path: PNG to write.
+    """
+    series = [
+        (f"{p} / {lv}", rates)
+        for p, by_level in sorted(table.items())
+        for lv, rates in sorted(by_level.items(), key=lambda kv: level_order(kv[0]))
+    ]
+    suites = sorted({s for _, rates in series for s in rates}, key=suite_order)
+    if not suites:
+        logger.info("suite_bars: no success rates; plot skipped.")
+        return None
+    fig = _figure(max(6, 1.2 * len(suites) * max(1, len(series)) ** 0.5 + 2), 4.5)
+    ax = fig.subplots()
+    x = np.arange(len(suites))
+    width = 0.8 / len(series)
+    for i, (label, rates) in enumerate(series):
+        ax.bar(x - 0.4 + width * (i + 0.5), [rates.get(s, np.nan) for s in suites], width, label=label)
+    ax.set_xticks(x, suites)
+    ax.set_ylabel("success rate (%)")
+    ax.set_ylim(0, 105)
+    ax.grid(axis="y", alpha=0.3)
+    ax.legend(fontsize=7, ncol=max(1, len(series) // 8 + 1))
+    return _save(fig, path)
+
+
+def plot_ablation(
+    gated: Mapping[str, Mapping[str, float]],
+    ungated: Mapping[str, Mapping[str, float]],
+    perturbed_level: str,
+    path: Path,
+    names: tuple[str, str] = ("gated", "ungated"),
+) -> Path | None:
+    """Gated vs ungated SR on clean and perturbed runs, per suite and on average (Fig. 6).
+
+    Args:
+        gated: ``{level: {suite: SR}}`` of the gated policy (levels ``"none"`` and ``perturbed_level``).
+        ungated: The same for the ungated policy.
+        perturbed_level: Which perturbed level to show.
+        path: PNG to write.
+        names: Legend names of the two policies.
+    """
+    bars = [
+        (f"{names[0]} clean", gated.get("none", {})),
+        (f"{names[1]} clean", ungated.get("none", {})),
+        (f"{names[0]} {perturbed_level}", gated.get(perturbed_level, {})),
+        (f"{names[1]} {perturbed_level}", ungated.get(perturbed_level, {})),
+    ]
+    bars = [(label, rates) for label, rates in bars if rates]
+    suites = sorted(set.intersection(*(set(r) for _, r in bars)), key=suite_order) if bars else []
+    if len(bars) < 2 or not suites:
+        logger.info("ablation: gated and ungated results on common suites are missing; plot skipped.")
+        return None
+    groups = [*suites, "Average"]
+    fig = _figure(1.5 * len(groups) + 2, 4.5)
+    ax = fig.subplots()
+    x = np.arange(len(groups))
+    width = 0.8 / len(bars)
+    colours = ["tab:blue", "tab:orange", "tab:cyan", "tab:red"]
+    for i, (label, rates) in enumerate(bars):
+        values = [rates[s] for s in suites]
+        values.append(float(np.mean(values)))
+        pos = x - 0.4 + width * (i + 0.5)
+        ax.bar(
+            pos, values, width, label=label, color=colours[i % len(colours)], hatch="//" if i >= 2 else None
+        )
+        for xi, v in zip(pos, values, strict=True):
+            ax.text(xi, v + 1, f"{v:.1f}", ha="center", fontsize=6, rotation=90)
+    ax.set_xticks(x, groups)
+    ax.set_ylabel("success rate (%)")
+    ax.set_ylim(0, 115)
+    ax.grid(axis="y", alpha=0.3)
+    ax.legend(fontsize=8)
+    return _save(fig, path)
+
+
+def _positions(ep: Mapping[str, Any]) -> np.ndarray | None:
+    """(n_steps + 1, 3) end-effector path starting at the reset position, or None without data."""
+    pts = [ep.get("eef_pos_initial"), *(ep.get("eef_pos") or [])]
+    if len(pts) < 2 or any(p is None or len(p) != 3 for p in pts):
+        return None
+    return np.asarray(pts, dtype=np.float64)
+
+
+def has_trajectory(ep: Mapping[str, Any]) -> bool:
+    """Whether an episode record carries a complete end-effector path."""
+    return _positions(ep) is not None
+
+
+def plot_trajectory(
+    episodes: Sequence[tuple[str, Mapping[str, Any]]], path: Path, title: str = ""
+) -> Path | None:
+    """End-effector paths (x-y and x-z) with the perturbation window and injected displacements (Fig. 4).
+
+    The window's steps are drawn thicker; at each perturbed step a red dashed arrow from the
+    position before the step shows ``(executed - policy)[:3] * 5 cm``, the displacement the
+    perturbation injected into the controller's goal.
+
+    Args:
+        episodes: ``(label, record)`` pairs, e.g. one successful and one failed episode.
+        path: PNG to write.
+        title: Figure title.
+    """
+    usable = [(label, ep, pos) for label, ep in episodes if (pos := _positions(ep)) is not None]
+    if not usable:
+        logger.info("%s: no episode with end-effector positions; plot skipped.", path.name)
+        return None
+    fig = _figure(11, 4.8)
+    axes = fig.subplots(1, 2)
+    colours = ["tab:green", "tab:gray", "tab:blue", "tab:purple"]
+    for (label, ep, pos), colour in zip(usable, colours, strict=False):
+        perturbed = np.asarray(ep.get("perturbed") or [False] * (len(pos) - 1), dtype=bool)
+        disp = (
+            np.asarray(ep.get("executed_actions"), dtype=np.float64)[:, :3]
+            - np.asarray(ep.get("policy_actions"), dtype=np.float64)[:, :3]
+        )
+        for ax, (i, j), names in zip(axes, [(0, 1), (0, 2)], [("x", "y"), ("x", "z")], strict=True):
+            ax.plot(pos[:, i], pos[:, j], color=colour, lw=1.2, label=label)
+            ax.plot(pos[0, i], pos[0, j], "o", color=colour, ms=5)
+            ax.plot(pos[-1, i], pos[-1, j], "s", color=colour, ms=5)
+            steps = np.flatnonzero(perturbed)
+            if steps.size:
+                # Segment from the position before to the position after each perturbed step.
+                seg = pos[steps.min() : steps.max() + 2]
+                ax.plot(seg[:, i], seg[:, j], color="orange", lw=4, alpha=0.5, zorder=1)
+                tips = []
+                for t in steps:
+                    d = disp[t] * ACTION_TO_METRES
+                    if abs(d[i]) + abs(d[j]) < 1e-9:
+                        continue
+                    tip = (pos[t, i] + d[i], pos[t, j] + d[j])
+                    tips.append(tip)
+                    ax.annotate(
+                        "",
+                        xy=tip,
+                        xytext=(pos[t, i], pos[t, j]),
+                        annotation_clip=False,
+                        arrowprops={"arrowstyle": "->", "color": "red", "linestyle": "--", "lw": 0.8},
+                    )
+                if tips:  # annotations do not take part in autoscaling: add the tips invisibly
+                    ax.plot(*np.asarray(tips).T, alpha=0.0)
+            ax.set_xlabel(f"{names[0]} (m)")
+            ax.set_ylabel(f"{names[1]} (m)")
+            ax.set_aspect("equal", adjustable="datalim")
+            ax.grid(alpha=0.3)
+    axes[0].plot([], [], color="orange", lw=4, alpha=0.5, label="perturbation window")
+    axes[0].plot([], [], color="red", ls="--", lw=0.8, label="injected displacement")
+    axes[0].legend(fontsize=7)
+    if title:
+        fig.suptitle(title)
+    return _save(fig, path)

@@ -1,0 +1,46 @@
+"""Per-key history lengths for LeRobot's dataset loader.
+
+LeRobot gives one ``observation_delta_indices`` list to every ``observation.*`` key, so a 16-step
+state history would also decode 16 frames of every camera per sample (measured on a local LIBERO
+dataset: 106 ms per sample against 47 ms with the history on the state alone). A config that
+defines ``delta_indices_for(key)`` gets its frames per key instead; every other config is resolved
+by LeRobot's own function, untouched.
+
+The hook is installed when :mod:`lerobot_dsvla` is imported (which LeRobot's plugin discovery
+does). Without it the policy still trains correctly, only slower: the model keeps the last image
+frame when it receives a history of them.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from typing import Any
+
+_ORIGINAL_ATTR = "_lerobot_dsvla_original"
+
+
+def resolve_delta_timestamps_per_key(original: Callable[..., Any]) -> Callable[..., Any]:
+    """Wrap LeRobot's ``resolve_delta_timestamps`` with per-key resolution for opting-in configs."""
+
+    def resolve(cfg: Any, ds_meta: Any) -> dict[str, list[float]] | None:
+        per_key = getattr(cfg, "delta_indices_for", None)
+        if per_key is None:
+            return original(cfg, ds_meta)
+        delta_timestamps = {}
+        for key in ds_meta.features:
+            indices = per_key(key)
+            if indices is not None:
+                delta_timestamps[key] = [i / ds_meta.fps for i in indices]
+        return delta_timestamps or None
+
+    setattr(resolve, _ORIGINAL_ATTR, original)
+    resolve.__doc__ = original.__doc__
+    return resolve
+
+
+def install_per_key_delta_timestamps() -> None:
+    """Install the per-key resolver into LeRobot's dataset factory (idempotent)."""
+    from lerobot.datasets import factory
+
+    if not hasattr(factory.resolve_delta_timestamps, _ORIGINAL_ATTR):
+        factory.resolve_delta_timestamps = resolve_delta_timestamps_per_key(factory.resolve_delta_timestamps)

@@ -1,0 +1,263 @@
+"""DS-VLA policy: shapes, rounds, state history, loss, checkpoints and errors, on a tiny backbone."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+
+from lerobot_dsvla.policies.dsvla.configuration_dsvla import DSVLAConfig
+from lerobot_dsvla.policies.dsvla.modeling_dsvla import DSVLAPolicy, update_state_history
+from lerobot_dsvla.policies.dsvla.vlm_backbone import VLMLoadError
+from lerobot_dsvla.tools.tiny_backbone import write_tiny_backbone
+from tests.helpers import libero_policy_features, random_batch, tiny_config
+
+
+@pytest.fixture(scope="module")
+def backbone(tmp_path_factory):
+    return write_tiny_backbone(tmp_path_factory.mktemp("tiny_vlm"))
+
+
+@pytest.fixture(scope="module")
+def policy(backbone):
+    torch.manual_seed(0)
+    return DSVLAPolicy(tiny_config(backbone))
+
+
+def observation(batch: dict, step: int = -1) -> dict:
+    obs = {k: v for k, v in batch.items() if k.startswith("observation.images") or k == "task"}
+    obs["observation.state"] = batch["observation.state"][:, step]
+    return obs
+
+
+def test_plugin_discovery_registers_policy_and_env():
+    from lerobot.configs.policies import PreTrainedConfig
+    from lerobot.envs.configs import EnvConfig
+    from lerobot.utils.import_utils import register_third_party_plugins
+
+    register_third_party_plugins()
+    assert PreTrainedConfig.get_choice_class("dsvla") is DSVLAConfig
+    assert "libero_perturbed" in EnvConfig.get_known_choices()
+
+
+def test_forward_loss_is_l1_of_both_rounds(policy):
+    batch = random_batch()
+    loss, info = policy.forward(batch)
+    assert loss.ndim == 0 and torch.isfinite(loss)
+    assert set(info) == {"l1_round0", "l1_round1"}
+    assert loss.item() == pytest.approx(info["l1_round0"] + info["l1_round1"], rel=1e-5)
+    # Independent reference: the same rounds through the inner model, L1 averaged by hand.
+    chunks, _ = policy.model(policy._encode(batch), policy._state_history(batch))
+    assert len(chunks) == 2 and chunks[0].shape == (2, 8, 7)
+    expected = sum((c - batch["action"]).abs().mean() for c in chunks)
+    assert loss.item() == pytest.approx(expected.item(), rel=1e-5)
+
+
+def test_padded_actions_do_not_count(policy):
+    batch = random_batch()
+    batch["action_is_pad"][:, 4:] = True
+    loss, _ = policy.forward(batch)
+    changed = dict(batch, action=batch["action"].clone())
+    changed["action"][:, 4:] = 100.0  # Padding targets: must not move the loss.
+    loss_changed, _ = policy.forward(changed)
+    assert loss.item() == pytest.approx(loss_changed.item(), rel=1e-6)
+
+
+def test_final_round_only_weights(backbone):
+    torch.manual_seed(0)
+    policy = DSVLAPolicy(tiny_config(backbone, round_loss_weights=[0.0, 1.0]))
+    loss, info = policy.forward(random_batch())
+    assert loss.item() == pytest.approx(info["l1_round1"], rel=1e-6)
+
+
+def test_gradients_reach_head_queries_and_vlm(policy):
+    policy.zero_grad()
+    loss, _ = policy.forward(random_batch())
+    loss.backward()
+    head = policy.model.action_head
+    assert head.readout.weight.grad is not None and head.readout.weight.grad.abs().sum() > 0
+    assert policy.model.queries.queries.grad.abs().sum() > 0
+    vlm_grads = [p.grad for p in policy.model.vlm.parameters() if p.grad is not None]
+    assert vlm_grads and any(g.abs().sum() > 0 for g in vlm_grads)
+    policy.zero_grad()
+
+
+def test_overwrite_state_update_matches_definition():
+    states = torch.randn(2, 16, 8)
+    actions = torch.randn(2, 8, 7)
+    new = update_state_history(actions, states, "overwrite")
+    assert torch.equal(new[:, :8, :7], actions)
+    assert torch.equal(new[:, :8, 7], states[:, :8, 7])  # Gripper dim keeps its old value.
+    assert torch.equal(new[:, 8:], torch.zeros(2, 8, 8))
+
+
+def test_integrate_state_update_appends_integrated_states():
+    states = torch.randn(1, 16, 8)
+    actions = torch.randn(1, 8, 7)
+    new = update_state_history(actions, states, "integrate", gain=0.5)
+    assert torch.equal(new[:, :8], states[:, 8:])
+    expected_last = states[:, -1, :6] + 0.5 * actions[:, :, :6].sum(dim=1)
+    torch.testing.assert_close(new[:, -1, :6], expected_last)
+    assert torch.equal(new[:, -1, 6:], states[:, -1, 6:])
+
+
+def test_select_action_pads_history_with_first_state_and_replans_every_step(policy):
+    batch = random_batch(batch_size=1)
+    policy.reset()
+    first = policy.select_action(observation(batch, 0))
+    assert first.shape == (1, 7)
+    history = torch.stack(list(policy._state_queue), dim=1)
+    assert history.shape == (1, 16, 8)
+    assert torch.equal(history, batch["observation.state"][:, :1].expand(1, 16, 8))
+    # n_action_steps=1: the next call re-plans from an updated history.
+    policy.select_action(observation(batch, 1))
+    assert torch.equal(policy._state_queue[-1], batch["observation.state"][:, 1])
+    # The first action equals the final-round chunk's first action on the padded history.
+    padded = dict(observation(batch, 0), **{"observation.state": history})
+    policy.reset()
+    assert torch.equal(first, policy.predict_action_chunk(padded)[:, 0])
+
+
+def test_action_queue_executes_chunks(backbone):
+    torch.manual_seed(0)
+    policy = DSVLAPolicy(tiny_config(backbone, n_action_steps=4))
+    batch = random_batch(batch_size=1)
+    policy.reset()
+    obs = observation(batch, 0)
+    chunk = policy.predict_action_chunk(
+        dict(obs, **{"observation.state": batch["observation.state"][:, :1].expand(1, 16, 8)})
+    )
+    actions = [policy.select_action(obs) for _ in range(4)]
+    torch.testing.assert_close(torch.cat(actions), chunk[0, :4])
+    assert len(policy._action_queue) == 0
+    policy.reset()
+    assert len(policy._state_queue) == 0
+
+
+def test_save_load_round_trip_gives_identical_actions(policy, tmp_path):
+    policy.save_pretrained(tmp_path)
+    assert (tmp_path / "vlm" / "config.json").is_file()
+    loaded = DSVLAPolicy.from_pretrained(tmp_path)
+    for name, tensor in policy.state_dict().items():
+        assert torch.equal(tensor, loaded.state_dict()[name]), name
+    batch = random_batch(batch_size=1, seed=3)
+    policy.reset()
+    loaded.reset()
+    for step in range(3):
+        assert torch.equal(
+            policy.select_action(observation(batch, step)), loaded.select_action(observation(batch, step))
+        )
+
+
+def test_checkpoint_does_not_need_the_original_backbone(policy, tmp_path, backbone):
+    # A copied checkpoint must rebuild its VLM from the bundled files, not from the original folder.
+    policy.save_pretrained(tmp_path / "ckpt")
+    import json
+
+    config_path = tmp_path / "ckpt" / "config.json"
+    config = json.loads(config_path.read_text())
+    config["vlm_model_name"] = str(tmp_path / "moved-away")
+    config_path.write_text(json.dumps(config))
+    loaded = DSVLAPolicy.from_pretrained(tmp_path / "ckpt")
+    assert torch.equal(loaded.model.action_head.readout.weight, policy.model.action_head.readout.weight)
+
+
+@pytest.mark.parametrize("head_type", ["lif", "mlp"])
+def test_head_variants_share_backbone_and_train(backbone, head_type):
+    torch.manual_seed(0)
+    policy = DSVLAPolicy(tiny_config(backbone, head_type=head_type, head_num_branches=1))
+    loss, _ = policy.forward(random_batch())
+    loss.backward()
+    assert torch.isfinite(loss)
+
+
+def test_ungated_head_has_no_gate(backbone):
+    policy = DSVLAPolicy(tiny_config(backbone, use_inhibitory_gate=False))
+    assert all(layer.gate is None for layer in policy.model.action_head.layers)
+
+
+def test_separate_vlm_learning_rate(policy):
+    groups = policy.get_optim_params()
+    assert len(groups) == 2
+    assert groups[1]["lr"] == policy.config.optimizer_lr_vlm
+    vlm_ids = {id(p) for p in policy.model.vlm.parameters()}
+    assert {id(p) for p in groups[1]["params"]} == vlm_ids
+    assert not vlm_ids & {id(p) for p in groups[0]["params"]}
+
+
+def test_freeze_vision_tower_and_vlm(backbone):
+    policy = DSVLAPolicy(tiny_config(backbone, freeze_vision_tower=True))
+    visual = policy.model.vlm.model.model.visual
+    assert not any(p.requires_grad for p in visual.parameters())
+    assert any(p.requires_grad for p in policy.model.vlm.model.model.language_model.parameters())
+    frozen = DSVLAPolicy(tiny_config(backbone, freeze_vlm=True))
+    assert len(frozen.get_optim_params()) == 1
+
+
+def test_selected_vlm_layers_build_one_block_each(backbone):
+    policy = DSVLAPolicy(tiny_config(backbone, vlm_layers=[1, -1]))
+    assert len(policy.model.queries.blocks) == 2
+    loss, _ = policy.forward(random_batch())
+    assert torch.isfinite(loss)
+
+
+# ---- bad input --------------------------------------------------------------------------------
+
+
+def test_missing_camera_is_a_clear_error(policy):
+    batch = random_batch()
+    del batch["observation.images.image2"]
+    with pytest.raises(KeyError, match=r"observation\.images\.image2.*--rename_map"):
+        policy.forward(batch)
+
+
+def test_missing_state_and_wrong_dims_are_clear_errors(policy):
+    batch = random_batch()
+    del batch["observation.state"]
+    with pytest.raises(KeyError, match="observation.state"):
+        policy.forward(batch)
+    batch = random_batch()
+    batch["observation.state"] = torch.randn(2, 16, 9)
+    with pytest.raises(ValueError, match="9 dims but the policy was built for 8"):
+        policy.forward(batch)
+    batch = random_batch()
+    batch["action"] = torch.randn(2, 8, 6)
+    with pytest.raises(ValueError, match="6 dims but the policy was built for 7"):
+        policy.forward(batch)
+
+
+def test_config_feature_validation(backbone):
+    inputs, outputs = libero_policy_features()
+    no_camera = {k: v for k, v in inputs.items() if "images" not in k}
+    with pytest.raises(ValueError, match="at least one camera"):
+        DSVLAPolicy(tiny_config(backbone, input_features=no_camera))
+    no_state = {k: v for k, v in inputs.items() if k != "observation.state"}
+    with pytest.raises(ValueError, match="needs the robot state"):
+        DSVLAPolicy(tiny_config(backbone, input_features=no_state))
+
+
+@pytest.mark.parametrize(
+    ("overrides", "match"),
+    [
+        ({"head_type": "transformer"}, "head_type must be one of"),
+        ({"state_update": "magic"}, "state_update must be one of"),
+        ({"round_loss_weights": [1.0]}, "one weight per round"),
+        ({"n_action_steps": 9}, "n_action_steps must be between 1 and chunk_size=8"),
+        ({"image_size": 100}, "multiple of 28"),
+    ],
+)
+def test_config_rejects_bad_values(overrides, match):
+    with pytest.raises(ValueError, match=match):
+        DSVLAConfig(**overrides)
+
+
+def test_unknown_vlm_offline_names_the_id_and_the_fix(tmp_path, monkeypatch):
+    monkeypatch.setenv("HF_HUB_OFFLINE", "1")
+    missing = "nobody/no-such-vlm-anywhere"
+    with pytest.raises(
+        VLMLoadError, match=r"(?s)nobody/no-such-vlm-anywhere.*HF_HUB_OFFLINE.*vlm_model_name=/path"
+    ):
+        DSVLAPolicy(tiny_config(tmp_path, vlm_model_name=missing))
+
+
+def test_remote_code_is_off_by_default():
+    assert DSVLAConfig().trust_remote_code is False
