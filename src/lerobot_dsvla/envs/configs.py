@@ -191,9 +191,12 @@ def _make_wrapped_env(
     """Create one LIBERO sub-env with its wrappers; runs in the worker process for async envs."""
     from lerobot_dsvla.envs.libero_setup import prepare_libero
     from lerobot_dsvla.envs.perturbation import ActionPerturbationWrapper
+    from lerobot_dsvla.envs.rendering import LastObservationFrameWrapper
 
     prepare_libero(assets_dir)
-    env: gym.Env = ActionPerturbationWrapper(base_fn(), protocol, horizon=horizon)
+    env: gym.Env = ActionPerturbationWrapper(
+        LastObservationFrameWrapper(base_fn()), protocol, horizon=horizon
+    )
     if record_dir is not None:
         from lerobot_dsvla.envs.recording import EpisodeRecorderWrapper
 

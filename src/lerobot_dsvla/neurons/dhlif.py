@@ -162,6 +162,8 @@ class DHLIFLayer(nn.Module):
         threshold_init: Initial firing threshold of every neuron.
         max_skip: Upper bound of the skip coefficient ``alpha = max_skip * sigmoid(rho)``.
         mask_seed: Seed of the fixed connectivity mask (stored in the state dict).
+        synapse_gain: Std of the synaptic weights times ``sqrt(D / nb)``, i.e. of a branch current
+            for unit-variance inputs (see ``reset_parameters``).
     """
 
     def __init__(
@@ -176,6 +178,7 @@ class DHLIFLayer(nn.Module):
         threshold_init: float = 1.0,
         max_skip: float = 0.2,
         mask_seed: int = 0,
+        synapse_gain: float = 3.0,
     ) -> None:
         super().__init__()
         if in_features < 1 or num_neurons < 1 or num_branches < 1:
@@ -199,6 +202,7 @@ class DHLIFLayer(nn.Module):
         self.threshold_init = float(threshold_init)
         self.max_skip = float(max_skip)
         self.mask_seed = mask_seed
+        self.synapse_gain = float(synapse_gain)
 
         rows = num_neurons * num_branches
         self.weight = nn.Parameter(torch.empty(rows, in_features))
@@ -218,10 +222,16 @@ class DHLIFLayer(nn.Module):
 
     def reset_parameters(self) -> None:
         """Re-initialise all learnable parameters (the mask is fixed and kept)."""
-        # Same scheme as nn.Linear, so the synapses start like a dense layer of this width.
-        nn.init.kaiming_uniform_(self.weight, a=math.sqrt(5))
-        bound = 1.0 / math.sqrt(self.in_features)
-        nn.init.uniform_(self.bias, -bound, bound)
+        # Uniform with std = synapse_gain / sqrt(fan-in of a branch) (D / nb inputs survive the mask).
+        # The branch low-pass (1 - beta ~ 0.15) and the gate (1 - g ~ 0.5) shrink each step's current
+        # about tenfold, so with nn.Linear's default (std 1 / sqrt(3 D)) the layers fed by sparse
+        # spikes never reached threshold: measured rates 0.007 / 0 / 0 at the paper's dims. Gain 3
+        # gives about 0.06 / 0.03 / 0.01 in the first round and 0.12 / 0.13 / 0.11 in the second,
+        # the range of firing rates the paper assumes.
+        fan_in = max(1, self.in_features // self.num_branches)
+        bound = self.synapse_gain * math.sqrt(3.0 / fan_in)
+        nn.init.uniform_(self.weight, -bound, bound)
+        nn.init.uniform_(self.bias, -1.0 / math.sqrt(fan_in), 1.0 / math.sqrt(fan_in))
         if self.gate is not None:
             self.gate.reset_parameters()
         nn.init.uniform_(self.branch_tau, *self.branch_tau_init)
