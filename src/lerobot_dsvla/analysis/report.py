@@ -24,6 +24,7 @@ from pathlib import Path
 from typing import Any
 
 from lerobot_dsvla.analysis import plots
+from lerobot_dsvla.analysis.dynamics import load_dynamics, plot_dynamics
 from lerobot_dsvla.analysis.metrics import (
     TrajectoryStats,
     macro_average,
@@ -32,6 +33,7 @@ from lerobot_dsvla.analysis.metrics import (
     trajectory_stats,
 )
 from lerobot_dsvla.analysis.records import Cell, RecordsError, level_order, load_cells, suite_order
+from lerobot_dsvla.envs.perturbation import PERTURBATION_PRESETS
 
 logger = logging.getLogger(__name__)
 
@@ -335,6 +337,20 @@ def build_report(
         add(
             f"End-effector trajectories: {policy}, {level}",
             plots.plot_trajectory(pick_examples(episodes), out / name, title=f"{policy} - {level}"),
+        )
+
+    for c in cells:
+        files = [f for folder in c.folders for f in sorted(Path(folder).glob("dynamics*.jsonl"))]
+        if not files:
+            continue
+        records = [r for f in files for r in load_dynamics(f)]
+        protocol = PERTURBATION_PRESETS.get(c.level)
+        window = (protocol.start, protocol.end) if protocol is not None else (0, 0)
+        add(
+            f"Head dynamics: {c.policy}, {c.level}, {c.suite}",
+            plot_dynamics(
+                records, window, out / f"dynamics_{_safe(c.policy)}_{_safe(c.level)}_{_safe(c.suite)}.png"
+            ),
         )
 
     parts = [

@@ -77,7 +77,11 @@ def evaluate_expert(env_cfg: Any, n_episodes: int, seed: int, output_dir: Path) 
     per_group: dict[str, Any] = {}
     for suite in envs:
         flags = [s for t in per_task if t["task_group"] == suite for s in t["metrics"]["successes"]]
-        per_group[suite] = {"pc_success": float(np.mean(flags) * 100), "n_episodes": len(flags), "video_paths": []}
+        per_group[suite] = {
+            "pc_success": float(np.mean(flags) * 100),
+            "n_episodes": len(flags),
+            "video_paths": [],
+        }
     every = [s for t in per_task for s in t["metrics"]["successes"]]
     info = {
         "per_task": per_task,

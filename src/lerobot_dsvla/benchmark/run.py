@@ -108,6 +108,7 @@ class BenchmarkConfig:
     device: str | None = None
     seed: int = 1000
     assets_dir: str | None = None
+    record_dynamics: bool = False
     extra_eval_args: list[str] = field(default_factory=list)
 
     def __post_init__(self) -> None:
@@ -198,6 +199,8 @@ def eval_arguments(config: BenchmarkConfig, cell: Cell) -> list[str]:
         args.append(f"--policy.path={cell.policy.path}")
         if config.device is not None:
             args.append(f"--policy.device={config.device}")
+        if config.record_dynamics and cell.policy.info().get("type") == "dsvla":
+            args.append(f"--policy.record_dynamics_dir={cell.folder}")
     return [*args, *config.extra_eval_args]
 
 
@@ -358,6 +361,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             device=args.device,
             seed=args.seed,
             assets_dir=args.assets_dir,
+            record_dynamics=args.record_dynamics,
             extra_eval_args=args.eval_arg,
         )
         cells = run_benchmark(config)

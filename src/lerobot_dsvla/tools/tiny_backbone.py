@@ -102,6 +102,13 @@ def _build_tokenizer(vocab_size: int):
     return fast
 
 
+def _mrope_section(spec: TinyBackboneSpec) -> list[int]:
+    """Split of the rotary frequencies over (time, height, width); it must sum to head_dim / 2."""
+    half = spec.text_hidden_size // spec.text_heads // 2
+    spatial = half * 3 // 8
+    return [half - 2 * spatial, spatial, spatial]
+
+
 def write_tiny_backbone(output_dir: str | Path, spec: TinyBackboneSpec | None = None) -> Path:
     """Write a tiny random Qwen2.5-VL model and its processor to ``output_dir``.
 
@@ -136,7 +143,7 @@ def write_tiny_backbone(output_dir: str | Path, spec: TinyBackboneSpec | None = 
             "num_attention_heads": spec.text_heads,
             "num_key_value_heads": spec.text_heads,
             "max_position_embeddings": 4096,
-            "rope_scaling": {"type": "mrope", "mrope_section": [2, 3, 3]},
+            "rope_scaling": {"type": "mrope", "mrope_section": _mrope_section(spec)},
             "tie_word_embeddings": True,
         },
         vision_config={

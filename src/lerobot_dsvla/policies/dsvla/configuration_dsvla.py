@@ -70,6 +70,8 @@ class DSVLAConfig(PreTrainedConfig):
         round_loss_weights: Weight of each round's L1 loss.
         binarize_gripper: Snap the de-normalised gripper command to -1 / +1 (LIBERO's convention).
         gripper_dim: Index of the gripper command in the action.
+        record_dynamics_dir: If set, rollouts write the head's per-step firing rates, gate values and
+            branch-state magnitudes there (see ``dynamics_recorder``).
         optimizer_lr: Learning rate of everything but the VLM.
         optimizer_lr_vlm: Learning rate of the VLM (when it trains).
     """
@@ -128,6 +130,9 @@ class DSVLAConfig(PreTrainedConfig):
     # Action post-processing.
     binarize_gripper: bool = True
     gripper_dim: int = 6
+
+    # Analysis: per-step head dynamics written during rollouts (None records nothing).
+    record_dynamics_dir: str | None = None
 
     # Training presets.
     optimizer_lr: float = 1e-4

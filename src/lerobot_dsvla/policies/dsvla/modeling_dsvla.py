@@ -27,6 +27,7 @@ from torch import Tensor, nn
 
 from lerobot_dsvla.policies.dsvla.action_heads import HeadState, build_action_head
 from lerobot_dsvla.policies.dsvla.configuration_dsvla import DSVLAConfig
+from lerobot_dsvla.policies.dsvla.dynamics_recorder import DynamicsRecorder
 from lerobot_dsvla.policies.dsvla.fusion import ActionQueryExtractor, GatedFiLM, StateHistoryEncoder
 from lerobot_dsvla.policies.dsvla.vlm_backbone import VLMBackbone, load_vlm, save_vlm_files
 
@@ -170,7 +171,10 @@ class DSVLAPolicy(PreTrainedPolicy):
             image_backend=config.vlm_image_backend,
         )
         self.model = DSVLAModel(config, vlm, processor)
-        self.record_dynamics = False
+        self.dynamics_recorder = (
+            DynamicsRecorder(config.record_dynamics_dir) if config.record_dynamics_dir else None
+        )
+        self.record_dynamics = self.dynamics_recorder is not None
         self.last_dynamics: list[dict[str, Tensor]] = []
         self.reset()
 
@@ -194,6 +198,7 @@ class DSVLAPolicy(PreTrainedPolicy):
     ) -> DSVLAPolicy:
         """Load a checkpoint (local folder or Hub id), rebuilding the VLM from the files bundled with
         it so that only the checkpoint itself needs to be reachable."""
+        _check_checkpoint_location(pretrained_name_or_path)
         hub = {
             "revision": revision,
             "cache_dir": cache_dir,
@@ -206,6 +211,39 @@ class DSVLAPolicy(PreTrainedPolicy):
         return super().from_pretrained(
             pretrained_name_or_path, config=config, bundled_vlm_dir=bundled, **hub, **kwargs
         )
+
+    def generate_model_card(
+        self,
+        dataset_repo_id: str,
+        model_type: str,
+        license: str | None,
+        tags: list[str] | None,
+        cfg: Any | None = None,
+        dataset_meta: Any | None = None,
+    ) -> Any:
+        """LeRobot's model card with the method, the backbone and the training data named."""
+        card = super().generate_model_card(dataset_repo_id, model_type, license, tags, cfg, dataset_meta)
+        config = self.config
+        backbone = config.vlm_model_name
+        if "/" in backbone and not Path(backbone).exists():
+            card.data.base_model = backbone
+        card.data.tags = sorted(set(card.data.tags or []) | {"dsvla", "spiking-neural-network", "dendritic"})
+        gate = "with" if config.use_inhibitory_gate else "without"
+        section = (
+            "## DS-VLA\n\n"
+            "A vision-language-action policy whose action head is built from dendritic spiking neurons "
+            "(DH-LIF: multi-branch leaky integrate-and-fire units with learned branch decays), "
+            f"{gate} the neuron-wise inhibitory gate.\n\n"
+            f"- **Backbone (VLM):** `{backbone}`, hidden layers {config.vlm_layers}\n"
+            f"- **Action head:** `{config.head_type}`, {config.head_num_layers} layers x {config.head_hidden_size} "
+            f"neurons x {config.head_num_branches} branches; {config.n_rounds} prediction rounds of "
+            f"{config.chunk_size} actions\n"
+            f"- **Training data:** `{dataset_repo_id}`\n"
+            "- **Code:** the `lerobot_policy_dsvla` plugin (`pip install` it, then `lerobot-eval "
+            "--policy.path=<this repo>`; `--env.type=libero_perturbed` evaluates under action perturbations)\n\n"
+        )
+        card.text = section + card.text
+        return card
 
     # ---- training ---------------------------------------------------------------------------
 
@@ -256,6 +294,9 @@ class DSVLAPolicy(PreTrainedPolicy):
         """Clear the state history and the action queue (call at every episode start)."""
         self._state_queue: deque[Tensor] = deque(maxlen=self.config.state_history)
         self._action_queue: deque[Tensor] = deque(maxlen=self.config.n_action_steps)
+        self._episode_step = 0
+        if getattr(self, "dynamics_recorder", None) is not None:
+            self.dynamics_recorder.start_episode()
 
     @torch.no_grad()
     def predict_action_chunk(self, batch: dict[str, Any]) -> Tensor:
@@ -288,6 +329,9 @@ class DSVLAPolicy(PreTrainedPolicy):
             history[OBS_STATE] = torch.stack(list(self._state_queue), dim=1)
             chunk = self.predict_action_chunk(history)
             self._action_queue.extend(chunk[:, : self.config.n_action_steps].transpose(0, 1))
+            if self.dynamics_recorder is not None:
+                self.dynamics_recorder.add(self._episode_step, self.last_dynamics[-1])
+        self._episode_step += 1
         return self._action_queue.popleft()
 
     # ---- inputs -----------------------------------------------------------------------------
@@ -330,6 +374,26 @@ class DSVLAPolicy(PreTrainedPolicy):
             pad = states[:, :1].expand(-1, history - states.shape[1], -1)
             states = torch.cat([pad, states], dim=1)
         return states[:, -history:].float()
+
+
+def _check_checkpoint_location(pretrained_name_or_path: str | Path) -> None:
+    """Fail with a clear message for a local path that holds no checkpoint (Hub ids pass)."""
+    text = str(pretrained_name_or_path)
+    path = Path(text)
+    looks_local = path.is_absolute() or text.startswith(".") or text.count("/") != 1 or path.exists()
+    if not looks_local:
+        return
+    if not path.is_dir():
+        raise FileNotFoundError(
+            f"No DS-VLA checkpoint at {text!r}: the folder does not exist. Pass a checkpoint folder (e.g. "
+            "outputs/train/<run>/checkpoints/last/pretrained_model) or a Hub id 'namespace/name'."
+        )
+    missing = [name for name in ("config.json", "model.safetensors") if not (path / name).is_file()]
+    if missing:
+        raise FileNotFoundError(
+            f"{text!r} is not a policy checkpoint: it lacks {', '.join(missing)}. LeRobot writes them under "
+            "<output_dir>/checkpoints/<step>/pretrained_model."
+        )
 
 
 def _bundled_vlm_dir(pretrained_name_or_path: str | Path, **hub: Any) -> Path | None:

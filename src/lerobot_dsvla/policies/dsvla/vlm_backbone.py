@@ -8,11 +8,18 @@ and never runs code shipped with a model unless ``trust_remote_code`` is set.
 
 from __future__ import annotations
 
+import json
+import logging
 import os
 from pathlib import Path
 
 import torch
 from torch import Tensor, nn
+
+logger = logging.getLogger(__name__)
+
+# What `PreTrainedPolicy.push_model_to_hub` uploads (its allow_patterns).
+HUB_UPLOADED_SUFFIXES = (".json", ".safetensors", ".yaml", ".md")
 
 _DTYPES = {"float32": torch.float32, "float16": torch.float16, "bfloat16": torch.bfloat16}
 
@@ -258,3 +265,18 @@ def save_vlm_files(model: nn.Module, processor: object, directory: str | Path) -
     directory.mkdir(parents=True, exist_ok=True)
     model.config.save_pretrained(directory)
     processor.save_pretrained(directory)
+    # LeRobot's Hub push uploads only *.json / *.safetensors / *.yaml / *.md files: keep the chat
+    # template in the JSON form transformers still reads, so a pushed checkpoint keeps it.
+    jinja = directory / "chat_template.jinja"
+    if jinja.is_file():
+        (directory / "chat_template.json").write_text(
+            json.dumps({"chat_template": jinja.read_text()}, indent=2) + "\n"
+        )
+        jinja.unlink()
+    unsupported = sorted(p.name for p in directory.iterdir() if p.suffix not in HUB_UPLOADED_SUFFIXES)
+    if unsupported:
+        logger.warning(
+            "Files of the VLM processor that LeRobot's Hub push will not upload: %s. The checkpoint "
+            "loads locally; from the Hub it needs them in tokenizer.json / *.json form.",
+            unsupported,
+        )

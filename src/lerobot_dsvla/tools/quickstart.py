@@ -1,0 +1,371 @@
+"""``lerobot-dsvla-quickstart``: from nothing to a robustness report, offline, on a CPU.
+
+Stages, each in its own folder under ``--output-dir`` and skipped when already complete:
+
+1. ``backbone/``  a tiny random Qwen2.5-VL with a locally built tokenizer (no download);
+2. ``data/``      scripted-expert demonstrations on one LIBERO task, recorded from initial
+   states the evaluation does not use, into a LeRobotDataset v3;
+3. ``train/``     DS-VLA trained on them with ``lerobot-train``;
+4. ``benchmark/`` ``lerobot-dsvla-benchmark``: the trained policy and the expert, clean and under
+   d1-d3, through ``lerobot-eval`` on the ``libero_perturbed`` env;
+5. ``report/``    ``lerobot-dsvla-report``: tables, ``summary.json`` and plots.
+
+A small model trained and evaluated on a single task exercises every real code path of the
+full-scale recipe (same CLIs, same env, same report); its numbers show the pipeline working, not
+the paper's result.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import os
+import shutil
+import subprocess
+import sys
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+logger = logging.getLogger(__name__)
+
+# The tiny CPU setting (also in configs/policy/dsvla_tiny_cpu.json; a test keeps the two equal).
+TINY_CPU_POLICY: dict[str, Any] = {
+    "type": "dsvla",
+    "vlm_torch_dtype": "float32",
+    "device": "cpu",
+    "image_size": 56,
+    "chunk_size": 8,
+    "n_action_steps": 1,
+    "state_history": 16,
+    "query_dim": 64,
+    "query_num_heads": 4,
+    "gru_hidden_size": 32,
+    "film_proj_dim": 32,
+    "head_type": "dendritic",
+    "head_hidden_size": 256,
+    "head_num_layers": 3,
+    "head_num_branches": 2,
+    "use_inhibitory_gate": True,
+    "optimizer_lr": 1e-3,
+    "optimizer_lr_vlm": 1e-3,
+    "scheduler_warmup_steps": 50,
+    "scheduler_decay_steps": 2000,
+    "push_to_hub": False,
+}
+
+DONE_MARKER = ".complete.json"
+
+
+@dataclass
+class QuickstartConfig:
+    """Sizes of the quickstart; the defaults finish in about 25 minutes on 2 CPU cores."""
+
+    output_dir: Path
+    suite: str = "libero_object"
+    task_id: int = 0
+    demos: int = 20
+    image_size: int = 64
+    train_steps: int = 1500
+    batch_size: int = 16
+    eval_episodes: int = 5
+    levels: list[str] = field(default_factory=lambda: ["none", "d1", "d2", "d3"])
+    episode_length: int | None = None
+    include_expert: bool = True
+    torch_threads: int = 1
+    assets_dir: str | None = None
+    seed: int = 1000
+    policy_overrides: dict[str, Any] = field(default_factory=dict)
+
+    @property
+    def stage_dirs(self) -> dict[str, Path]:
+        return {s: self.output_dir / s for s in ("backbone", "data", "train", "benchmark", "report")}
+
+
+def _done(folder: Path) -> bool:
+    return (folder / DONE_MARKER).is_file()
+
+
+def _mark_done(folder: Path, **info: Any) -> None:
+    (folder / DONE_MARKER).write_text(json.dumps(info, indent=2) + "\n")
+
+
+def _fresh(folder: Path) -> Path:
+    """An interrupted stage starts again from an empty folder."""
+    if folder.exists():
+        shutil.rmtree(folder)
+    folder.mkdir(parents=True)
+    return folder
+
+
+def subprocess_env(config: QuickstartConfig) -> dict[str, str]:
+    """Environment of the stage subprocesses.
+
+    One torch thread: on a 2-core machine the simulator's software renderer and torch's OpenMP
+    threads contend, and small ops then run 10-20x slower with two threads than with one.
+    """
+    env = dict(os.environ)
+    env.setdefault("MUJOCO_GL", "egl")
+    env["OMP_NUM_THREADS"] = str(config.torch_threads)
+    env.setdefault("TOKENIZERS_PARALLELISM", "false")
+    if config.assets_dir is not None:
+        env["LEROBOT_DSVLA_LIBERO_ASSETS"] = str(config.assets_dir)
+    return env
+
+
+def train_arguments(config: QuickstartConfig, backbone: Path, data: Path, train_dir: Path) -> list[str]:
+    """``lerobot-train`` arguments of the quickstart's training stage."""
+    policy = {**TINY_CPU_POLICY, **config.policy_overrides}
+    args = [f"--policy.{key}={_cli_value(value)}" for key, value in policy.items()]
+    return [
+        *args,
+        f"--policy.vlm_model_name={backbone}",
+        "--dataset.repo_id=local/dsvla_quickstart",
+        f"--dataset.root={data}",
+        f"--output_dir={train_dir}",
+        f"--steps={config.train_steps}",
+        f"--batch_size={config.batch_size}",
+        f"--save_freq={config.train_steps}",
+        f"--log_freq={max(1, config.train_steps // 20)}",
+        "--num_workers=0",
+        "--wandb.enable=false",
+        f"--seed={config.seed}",
+    ]
+
+
+def _cli_value(value: Any) -> str:
+    if isinstance(value, bool):
+        return str(value).lower()
+    if isinstance(value, list | tuple):
+        return "[" + ",".join(_cli_value(v) for v in value) + "]"
+    return str(value)
+
+
+def _run(command: list[str], log_path: Path, env: dict[str, str]) -> None:
+    with log_path.open("w") as log:
+        log.write(" ".join(command) + "\n")
+        log.flush()
+        result = subprocess.run(
+            command, stdout=log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL, env=env
+        )
+    if result.returncode != 0:
+        tail = "".join(log_path.read_text().splitlines(keepends=True)[-20:])
+        raise RuntimeError(
+            f"{Path(command[0]).name} failed (exit {result.returncode}); log: {log_path}\n{tail}"
+        )
+
+
+def _bin(name: str) -> str:
+    """A console script of this environment (next to its Python)."""
+    candidate = Path(sys.executable).with_name(name)
+    return str(candidate) if candidate.exists() else name
+
+
+def run_quickstart(config: QuickstartConfig) -> dict[str, float]:
+    """Run (or resume) every stage.
+
+    Returns:
+        Wall time in seconds of each stage run now (skipped stages are absent).
+    """
+    from lerobot_dsvla.benchmark.run import BenchmarkConfig, PolicySpec, run_benchmark
+    from lerobot_dsvla.tools.record import record_dataset
+    from lerobot_dsvla.tools.tiny_backbone import write_tiny_backbone
+
+    dirs = config.stage_dirs
+    config.output_dir.mkdir(parents=True, exist_ok=True)
+    env = subprocess_env(config)
+    os.environ.update({k: env[k] for k in ("MUJOCO_GL", "OMP_NUM_THREADS")})
+    import torch
+
+    torch.set_num_threads(config.torch_threads)
+    timings: dict[str, float] = {}
+
+    def stage(name: str) -> bool:
+        if _done(dirs[name]):
+            print(f"[{name}] complete, skipped ({dirs[name]})")
+            return False
+        print(f"[{name}] running ...", flush=True)
+        return True
+
+    if stage("backbone"):
+        start = time.perf_counter()
+        write_tiny_backbone(_fresh(dirs["backbone"]))
+        timings["backbone"] = time.perf_counter() - start
+        _mark_done(dirs["backbone"], wall_s=timings["backbone"])
+
+    if stage("data"):
+        start = time.perf_counter()
+        data = dirs["data"]
+        if data.exists():
+            shutil.rmtree(data)
+        # Demonstrations come from initial states after the ones the evaluation uses (0..n-1).
+        summary = record_dataset(
+            config.suite,
+            [config.task_id],
+            data,
+            episodes_per_task=config.demos,
+            start_init_state=config.eval_episodes,
+            image_size=config.image_size,
+            repo_id="local/dsvla_quickstart",
+            assets_dir=config.assets_dir,
+            seed=config.seed + 10_000,
+            # LIBERO's fixed initial states make a soft reset equivalent and skip rebuilding the scene.
+            hard_reset=False,
+        )
+        timings["data"] = time.perf_counter() - start
+        _mark_done(data, wall_s=timings["data"], n_saved=summary.n_saved, n_failed=summary.n_failed)
+        print(
+            f"[data] {summary.n_saved} demonstrations saved, {summary.n_failed} failed expert episodes dropped"
+        )
+
+    train_dir = dirs["train"]
+    if stage("train"):
+        start = time.perf_counter()
+        if train_dir.exists():
+            shutil.rmtree(train_dir)
+        train_dir.parent.mkdir(parents=True, exist_ok=True)
+        log = config.output_dir / "train.log"
+        _run(
+            [_bin("lerobot-train"), *train_arguments(config, dirs["backbone"], dirs["data"], train_dir)],
+            log,
+            env,
+        )
+        timings["train"] = time.perf_counter() - start
+        _mark_done(train_dir, wall_s=timings["train"], log=str(log))
+    checkpoint = train_dir / "checkpoints" / "last" / "pretrained_model"
+
+    if stage("benchmark"):
+        start = time.perf_counter()
+        policies = [PolicySpec("dsvla_tiny", str(checkpoint))]
+        if config.include_expert:
+            policies.append(PolicySpec("scripted_expert", "expert"))
+        dirs["benchmark"].mkdir(parents=True, exist_ok=True)
+        previous = {k: os.environ.get(k) for k in env}
+        os.environ.update(env)
+        try:
+            run_benchmark(
+                BenchmarkConfig(
+                    policies=policies,
+                    suites=[config.suite],
+                    levels=list(config.levels),
+                    output_dir=dirs["benchmark"],
+                    n_episodes=config.eval_episodes,
+                    task_ids=[config.task_id],
+                    image_size=config.image_size,
+                    episode_length=config.episode_length,
+                    device="cpu",
+                    seed=config.seed,
+                    assets_dir=config.assets_dir,
+                    record_dynamics=True,
+                    extra_eval_args=["--env.hard_reset=false"],
+                )
+            )
+        finally:
+            for key, value in previous.items():
+                if value is None:
+                    os.environ.pop(key, None)
+                else:
+                    os.environ[key] = value
+        timings["benchmark"] = time.perf_counter() - start
+        _mark_done(dirs["benchmark"], wall_s=timings["benchmark"])
+
+    if stage("report"):
+        from lerobot_dsvla.analysis.report import main as report_main
+
+        start = time.perf_counter()
+        _fresh(dirs["report"])
+        code = report_main([str(dirs["benchmark"]), "--output-dir", str(dirs["report"])])
+        if code not in (0, None):
+            raise RuntimeError(f"lerobot-dsvla-report failed with exit code {code}")
+        timings["report"] = time.perf_counter() - start
+        _mark_done(dirs["report"], wall_s=timings["report"])
+
+    times = config.output_dir / "stage_times.json"
+    previous_times = json.loads(times.read_text()) if times.is_file() else {}
+    times.write_text(json.dumps({**previous_times, **timings}, indent=2) + "\n")
+    return timings
+
+
+def build_parser() -> argparse.ArgumentParser:
+    defaults = QuickstartConfig(output_dir=Path("."))
+    parser = argparse.ArgumentParser(
+        prog="lerobot-dsvla-quickstart",
+        description="Record LIBERO demonstrations, train DS-VLA with lerobot-train, benchmark it with "
+        "lerobot-eval clean and under d1-d3, and write the report. Offline, on a CPU; resumable.",
+    )
+    parser.add_argument("--output-dir", type=Path, required=True, help="Folder of all stages.")
+    parser.add_argument("--suite", default=defaults.suite)
+    parser.add_argument("--task-id", type=int, default=defaults.task_id)
+    parser.add_argument("--demos", type=int, default=defaults.demos, help="Expert episodes to record.")
+    parser.add_argument("--image-size", type=int, default=defaults.image_size, help="Camera resolution.")
+    parser.add_argument("--train-steps", type=int, default=defaults.train_steps)
+    parser.add_argument("--batch-size", type=int, default=defaults.batch_size)
+    parser.add_argument(
+        "--eval-episodes", type=int, default=defaults.eval_episodes, help="Episodes per level."
+    )
+    parser.add_argument("--levels", default=",".join(defaults.levels), help="Comma-separated levels.")
+    parser.add_argument("--episode-length", type=int, default=None, help="Override the suite's horizon.")
+    parser.add_argument("--no-expert", action="store_true", help="Leave the expert's reference row out.")
+    parser.add_argument("--torch-threads", type=int, default=defaults.torch_threads)
+    parser.add_argument("--assets-dir", default=None, help="Local LIBERO assets folder.")
+    parser.add_argument("--seed", type=int, default=defaults.seed)
+    parser.add_argument(
+        "--policy-override",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="Override a field of the tiny policy preset (JSON value), e.g. use_inhibitory_gate=false.",
+    )
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """CLI entry point; returns the exit code."""
+    logging.basicConfig(level=logging.INFO, format="%(message)s")
+    args = build_parser().parse_args(argv)
+    overrides = {}
+    for item in args.policy_override:
+        key, sep, value = item.partition("=")
+        if not sep:
+            print(f"--policy-override expects KEY=VALUE, got {item!r}", file=sys.stderr)
+            return 2
+        try:
+            overrides[key] = json.loads(value)
+        except json.JSONDecodeError:
+            overrides[key] = value
+    config = QuickstartConfig(
+        output_dir=args.output_dir,
+        suite=args.suite,
+        task_id=args.task_id,
+        demos=args.demos,
+        image_size=args.image_size,
+        train_steps=args.train_steps,
+        batch_size=args.batch_size,
+        eval_episodes=args.eval_episodes,
+        levels=[lv.strip() for lv in args.levels.split(",") if lv.strip()],
+        episode_length=args.episode_length,
+        include_expert=not args.no_expert,
+        torch_threads=args.torch_threads,
+        assets_dir=args.assets_dir,
+        seed=args.seed,
+        policy_overrides=overrides,
+    )
+    start = time.perf_counter()
+    try:
+        timings = run_quickstart(config)
+    except RuntimeError as err:
+        print(f"lerobot-dsvla-quickstart: {err}", file=sys.stderr)
+        return 1
+    for name, seconds in timings.items():
+        print(f"  {name:<10} {seconds:7.1f} s")
+    print(f"Quickstart finished in {time.perf_counter() - start:.0f} s.")
+    print(f"Report: {config.stage_dirs['report'] / 'report.md'}")
+    print(f"Summary: {config.stage_dirs['report'] / 'summary.json'}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
