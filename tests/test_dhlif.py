@@ -257,3 +257,23 @@ def test_bad_input_shape() -> None:
         DHLIFLayer(D, N, NB)(torch.randn(B, D))
     with pytest.raises(ValueError):
         DHLIFLayer(D, N, NB)(torch.randn(B, T, D + 1))
+
+
+def test_inference_cache_of_masked_weights_follows_weight_updates():
+    torch.manual_seed(0)
+    layer = DHLIFLayer(12, 5, num_branches=2)
+    x = torch.randn(2, 4, 12)
+    with torch.no_grad():
+        first = layer(x).membrane
+        assert torch.equal(layer.masked_weight(), layer.weight * layer.mask)
+        layer.weight.mul_(2.0)  # an in-place update (optimizer step, load_state_dict) invalidates it
+        assert torch.equal(layer.masked_weight(), layer.weight * layer.mask)
+        second = layer(x).membrane
+    assert not torch.equal(first, second)
+    reference = DHLIFLayer(12, 5, num_branches=2)
+    reference.load_state_dict(layer.state_dict())
+    with torch.no_grad():
+        torch.testing.assert_close(reference(x).membrane, second)
+    # With autograd the product is rebuilt, so gradients reach only unmasked weights.
+    layer(x).membrane.sum().backward()
+    assert torch.all(layer.weight.grad[layer.mask == 0] == 0)

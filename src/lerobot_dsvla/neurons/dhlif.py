@@ -241,6 +241,29 @@ class DHLIFLayer(nn.Module):
             self.skip_logit.zero_()
             self.threshold.fill_(self.threshold_init)
 
+    def masked_weight(self) -> Tensor:
+        """The synaptic weights with the fixed mask applied.
+
+        Without autograd (inference) the product is cached until the weights or the mask change
+        (tracked through their version counters): it is about 40% of a batch-1 forward at the
+        paper's dimensions. With autograd it is recomputed, so masked weights get no gradient.
+        """
+        if torch.is_grad_enabled() and self.weight.requires_grad:
+            return self.weight * self.mask
+        key = (
+            self.weight.data_ptr(),
+            self.weight._version,
+            self.mask.data_ptr(),
+            self.mask._version,
+            self.weight.dtype,
+            self.weight.device,
+        )
+        cache = self.__dict__.get("_masked_weight_cache")
+        if cache is None or cache[0] != key:
+            cache = (key, (self.weight * self.mask).detach())
+            self.__dict__["_masked_weight_cache"] = cache
+        return cache[1]
+
     @property
     def branch_decay(self) -> Tensor:
         """Branch decay ``beta = sigmoid(tau)``, shape ``[N, nb]``."""
@@ -304,7 +327,7 @@ class DHLIFLayer(nn.Module):
         cut = set(detach_at)
 
         # Multi-step: the synaptic and gate products cover all B*T rows at once.
-        current = F.linear(x, self.weight * self.mask, self.bias).view(B, T, N, nb)
+        current = F.linear(x, self.masked_weight(), self.bias).view(B, T, N, nb)
         gate = torch.sigmoid(self.gate(x)) if self.gate is not None else None
 
         beta, lam, alpha, theta = self.branch_decay, self.soma_decay, self.skip, self.threshold

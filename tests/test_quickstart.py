@@ -1,0 +1,44 @@
+"""The README's main command in a shrunken form: demos -> lerobot-train -> benchmark -> report."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+
+from lerobot_dsvla.tools.quickstart import main
+
+pytestmark = pytest.mark.libero
+
+LEVELS = ["none", "d1", "d2", "d3"]
+
+
+def test_quickstart_runs_end_to_end_and_resumes(tmp_path, libero_assets, capsys):
+    out = tmp_path / "quickstart"
+    args = [
+        "--output-dir", str(out), "--demos", "2", "--train-steps", "4", "--batch-size", "4",
+        "--eval-episodes", "1", "--episode-length", "48", "--assets-dir", str(libero_assets),
+    ]  # fmt: skip
+    assert main(args) == 0
+    printed = capsys.readouterr().out
+    assert str(out / "report" / "report.md") in printed
+    for stage in ("backbone", "data", "train", "benchmark", "report"):
+        assert (out / stage / ".complete.json").is_file(), stage
+    summary = json.loads((out / "report" / "summary.json").read_text())
+    assert set(summary) == {"dsvla_tiny", "scripted_expert"}
+    for policy in summary.values():
+        assert set(policy) == set(LEVELS)
+        for level in LEVELS:
+            cell = policy[level]["libero_object"]
+            assert cell["n_episodes"] == 1 and 0.0 <= cell["success_rate"] <= 100.0
+            assert policy[level]["average"] == cell["success_rate"]
+    for figure in ("success_vs_difficulty.png", "suite_bars.png"):
+        assert (out / "report" / figure).stat().st_size > 0
+    assert list((out / "report").glob("dynamics_dsvla_tiny_*.png")), "no head-dynamics plot"
+    times = json.loads((out / "stage_times.json").read_text())
+    assert set(times) == {"backbone", "data", "train", "benchmark", "report"}
+
+    # A second run finds every stage complete and redoes nothing.
+    assert main(args) == 0
+    assert printed.count("running") == 5
+    assert capsys.readouterr().out.count("complete, skipped") == 5
