@@ -68,7 +68,7 @@ def test_window_past_horizon_and_unknown_level_fail_before_any_simulation():
     with pytest.raises(ValueError, match="past the episode horizon"):
         LiberoPerturbedEnvConfig(task="libero_object", perturb="d3", episode_length=30)
     with pytest.raises(ValueError, match="Unknown perturbation level"):
-        LiberoPerturbedEnvConfig(task="libero_object", perturb="d9").protocol
+        LiberoPerturbedEnvConfig(task="libero_object", perturb="d9")
 
 
 def test_async_vector_env_gives_paired_per_episode_perturbations(libero_assets):
