@@ -1,0 +1,371 @@
+"""``lerobot-dsvla-record``: record scripted-expert LIBERO episodes into a LeRobotDataset (v3).
+
+Episodes start from LIBERO's fixed initial states and are driven by
+:class:`~lerobot_dsvla.tools.expert.ScriptedExpert`. Observations go through LeRobot's own
+evaluation path (``LiberoEnv`` -> ``preprocess_observation`` -> ``LiberoProcessorStep``), so the
+recorded pixels (rotated 180 degrees) and the 8-d state are exactly what a policy sees in
+``lerobot-eval``. The features match the public LIBERO LeRobot datasets:
+``observation.images.image`` / ``observation.images.image2`` (uint8 HWC), ``observation.state``
+(8 float32: eef position, axis-angle, two gripper finger joints), ``action`` (7 float32) and the
+instruction as ``task``; 20 fps.
+
+Only successful episodes are saved; failures are counted and reported. With ``--perturb`` the
+executed actions pass through :class:`~lerobot_dsvla.envs.ActionPerturbationWrapper`, while the
+*recorded* action stays the expert's own command: the dataset then shows how the expert recovers
+from perturbations, never the corrupted actions themselves.
+
+Example:
+    lerobot-dsvla-record --suite libero_object --task-ids 0 --episodes-per-task 5 \\
+        --output-dir data/libero_object_expert --image-size 128
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import shutil
+import sys
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+logger = logging.getLogger(__name__)
+
+DEFAULT_REPO_ID = "local/dsvla_libero_expert"
+FPS = 20  # LIBERO's control frequency, LeRobot's LiberoEnv config fps
+STATE_NAMES = ["x", "y", "z", "axis_angle1", "axis_angle2", "axis_angle3", "gripper_left", "gripper_right"]
+ACTION_NAMES = ["x", "y", "z", "roll", "pitch", "yaw", "gripper"]
+IMAGE_KEYS = ("observation.images.image", "observation.images.image2")
+PERTURB_LEVELS = ("none", "d1", "d2", "d3")
+
+
+@dataclass
+class RecordSummary:
+    """What :func:`record_dataset` did.
+
+    Attributes:
+        n_saved: Successful episodes written to the dataset.
+        n_failed: Expert episodes that did not succeed (not saved).
+        root: Dataset root folder.
+        repo_id: Dataset repo id.
+        wall_time_s: Total wall time, seconds.
+        episode_lengths: Frames of each saved episode.
+        failures: ``(task_id, init_state)`` of each failed episode.
+    """
+
+    n_saved: int
+    n_failed: int
+    root: Path
+    repo_id: str
+    wall_time_s: float
+    episode_lengths: list[int] = field(default_factory=list)
+    failures: list[tuple[int, int]] = field(default_factory=list)
+
+
+def dataset_features(image_size: int, use_videos: bool = False) -> dict[str, dict[str, Any]]:
+    """LeRobot feature spec of the recorded dataset (same keys as the public LIBERO datasets)."""
+    image = {
+        "dtype": "video" if use_videos else "image",
+        "shape": (image_size, image_size, 3),
+        "names": ["height", "width", "channel"],
+    }
+    return {
+        IMAGE_KEYS[0]: dict(image),
+        IMAGE_KEYS[1]: dict(image),
+        "observation.state": {"dtype": "float32", "shape": (8,), "names": list(STATE_NAMES)},
+        "action": {"dtype": "float32", "shape": (7,), "names": list(ACTION_NAMES)},
+    }
+
+
+def _batch(tree: Any) -> Any:
+    """Add a leading batch axis to every array, as a one-env ``SyncVectorEnv`` would."""
+    if isinstance(tree, dict):
+        return {k: _batch(v) for k, v in tree.items()}
+    if isinstance(tree, np.ndarray):
+        return tree[None]
+    return tree
+
+
+class _PolicyView:
+    """Turns a ``LiberoEnv`` observation into the policy's pixels and state, via LeRobot's pipeline."""
+
+    def __init__(self, env_cfg: Any) -> None:
+        self._preprocessor, _ = env_cfg.get_env_processors()
+
+    def __call__(self, obs: dict[str, Any], task: str) -> dict[str, np.ndarray]:
+        import torch
+        from lerobot.envs.utils import preprocess_observation
+
+        processed = preprocess_observation(_batch(obs))
+        processed["task"] = [task]
+        processed = self._preprocessor(processed)
+        frame: dict[str, np.ndarray] = {}
+        for key in IMAGE_KEYS:
+            # Policy images are uint8/255 floats: *255 and rounding recovers the exact bytes.
+            img = processed[key][0].permute(1, 2, 0).mul(255.0).round().clamp(0, 255).to(torch.uint8)
+            frame[key] = img.numpy()
+        frame["observation.state"] = processed["observation.state"][0].numpy().astype(np.float32)
+        return frame
+
+
+def _prepare_root(root: Path, overwrite: bool) -> None:
+    if root.exists() and any(root.iterdir()):
+        if not overwrite:
+            raise FileExistsError(
+                f"Output dir {root} exists and is not empty; pass --overwrite (overwrite=True) to replace it."
+            )
+        shutil.rmtree(root)
+    elif root.exists():
+        root.rmdir()  # LeRobotDataset.create insists on creating the root itself
+
+
+def record_dataset(
+    suite: str,
+    task_ids: Sequence[int],
+    output_dir: str | Path,
+    *,
+    episodes_per_task: int = 1,
+    start_init_state: int = 0,
+    image_size: int = 128,
+    repo_id: str = DEFAULT_REPO_ID,
+    perturb: str = "none",
+    max_steps: int | None = None,
+    assets_dir: str | Path | None = None,
+    seed: int = 0,
+    use_videos: bool = False,
+    overwrite: bool = False,
+    hard_reset: bool = True,
+    progress: bool = True,
+) -> RecordSummary:
+    """Record successful scripted-expert episodes of LIBERO tasks into a local LeRobotDataset.
+
+    Args:
+        suite: LIBERO suite, e.g. ``"libero_object"``.
+        task_ids: Task ids of the suite to record.
+        output_dir: Dataset root (must not exist or be empty unless ``overwrite``).
+        episodes_per_task: Episodes attempted per task, from consecutive fixed initial states.
+        start_init_state: Index of the first initial state (wraps around the task's 50).
+        image_size: Height and width of both cameras.
+        repo_id: Repo id stored in the dataset metadata.
+        perturb: Action-perturbation level applied to executed actions ("none", "d1", "d2", "d3");
+            the recorded action is always the expert's own command.
+        max_steps: Policy-step limit per episode; defaults to the suite's horizon (``PAPER_HORIZONS``).
+        assets_dir: LIBERO assets folder (see :func:`~lerobot_dsvla.envs.libero_setup.prepare_libero`).
+        seed: Base seed; episode ``i`` (counted over the whole run) resets with ``seed + i``.
+        use_videos: Encode cameras as MP4 videos instead of PNG images.
+        overwrite: Replace an existing non-empty ``output_dir``.
+        hard_reset: LeRobot's ``hard_reset`` (rebuild the sim on every reset; slower, LeRobot's default).
+        progress: Show a tqdm bar over episodes.
+
+    Returns:
+        A :class:`RecordSummary`. The dataset exists only when ``n_saved > 0``.
+
+    Raises:
+        FileExistsError: ``output_dir`` is non-empty and ``overwrite`` is false.
+        ValueError: Invalid arguments, or a task the expert cannot solve.
+    """
+    from lerobot_dsvla.envs.libero_setup import prepare_libero
+
+    if perturb not in PERTURB_LEVELS:
+        raise ValueError(f"perturb must be one of {PERTURB_LEVELS}, got {perturb!r}.")
+    if episodes_per_task < 1:
+        raise ValueError(f"episodes_per_task must be >= 1, got {episodes_per_task}.")
+    if image_size < 8:
+        raise ValueError(f"image_size must be >= 8, got {image_size}.")
+    task_ids = [int(t) for t in task_ids]
+    if not task_ids:
+        raise ValueError("task_ids must name at least one task.")
+    root = Path(output_dir).expanduser().resolve()
+    _prepare_root(root, overwrite)
+    prepare_libero(assets_dir)
+
+    # Imported late: these import hf-libero, which prepare_libero made prompt- and Hub-free.
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+    from lerobot.envs.configs import LiberoEnv as LiberoEnvConfig
+    from lerobot.envs.libero import LiberoEnv, _get_suite, _select_task_ids
+    from tqdm.auto import tqdm
+
+    from lerobot_dsvla.envs.configs import DEFAULT_HORIZON, PAPER_HORIZONS
+    from lerobot_dsvla.tools.expert import ScriptedExpert, raw_observation
+
+    t0 = time.perf_counter()
+    suite_obj = _get_suite(suite)
+    task_ids = _select_task_ids(len(suite_obj.tasks), task_ids)
+    horizon = int(max_steps) if max_steps is not None else PAPER_HORIZONS.get(suite, DEFAULT_HORIZON)
+    if horizon < 1:
+        raise ValueError(f"max_steps must be >= 1, got {horizon}.")
+    env_cfg = LiberoEnvConfig(task=suite, observation_height=image_size, observation_width=image_size)
+    view = _PolicyView(env_cfg)
+    gym_kwargs = dict(env_cfg.gym_kwargs)
+    gym_kwargs["hard_reset"] = hard_reset
+
+    dataset: LeRobotDataset | None = None
+    summary = RecordSummary(n_saved=0, n_failed=0, root=root, repo_id=repo_id, wall_time_s=0.0)
+    episode_counter = 0
+    bar = tqdm(total=len(task_ids) * episodes_per_task, desc="episodes", unit="ep", disable=not progress)
+    try:
+        for task_id in task_ids:
+            base = LiberoEnv(
+                task_suite=suite_obj,
+                task_id=task_id,
+                task_suite_name=suite,
+                episode_length=horizon,
+                camera_name=env_cfg.camera_name,
+                init_states=True,
+                control_mode=env_cfg.control_mode,
+                **gym_kwargs,
+            )
+            env: Any = base
+            if perturb != "none":
+                from lerobot_dsvla.envs.perturbation import ActionPerturbationWrapper
+
+                env = ActionPerturbationWrapper(base, perturb, horizon=horizon)
+            instruction = base.task_description
+            try:
+                for k in range(episodes_per_task):
+                    init_state = start_init_state + k
+                    base.init_state_id = init_state  # LiberoEnv uses init_states[id % n]
+                    obs, _ = env.reset(seed=seed + episode_counter)
+                    episode_counter += 1
+                    expert = ScriptedExpert.from_env(base)
+                    frames: list[dict[str, Any]] = []
+                    success = False
+                    for _ in range(horizon):
+                        action = expert.act(raw_observation(base))
+                        frame = view(obs, instruction)
+                        frame["action"] = action.astype(np.float32)
+                        frames.append(frame)
+                        obs, _, terminated, truncated, info = env.step(action)
+                        if info.get("is_success", False):
+                            success = True
+                            break
+                        if terminated or truncated:
+                            break
+                    if success:
+                        if dataset is None:
+                            dataset = LeRobotDataset.create(
+                                repo_id=repo_id,
+                                fps=FPS,
+                                features=dataset_features(image_size, use_videos),
+                                root=root,
+                                robot_type="panda",
+                                use_videos=use_videos,
+                            )
+                        for frame in frames:
+                            dataset.add_frame({**frame, "task": instruction})
+                        dataset.save_episode()
+                        summary.n_saved += 1
+                        summary.episode_lengths.append(len(frames))
+                    else:
+                        summary.n_failed += 1
+                        summary.failures.append((task_id, init_state % len(base._init_states)))
+                        logger.info("task %d init state %d: expert failed", task_id, init_state)
+                    bar.update(1)
+                    bar.set_postfix(saved=summary.n_saved, failed=summary.n_failed)
+            finally:
+                env.close()
+    finally:
+        bar.close()
+        if dataset is not None:
+            dataset.finalize()
+    summary.wall_time_s = time.perf_counter() - t0
+    return summary
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The command-line interface of ``lerobot-dsvla-record``."""
+    parser = argparse.ArgumentParser(
+        prog="lerobot-dsvla-record",
+        description=(
+            "Record scripted-expert LIBERO episodes (fixed initial states) into a local LeRobotDataset "
+            "v3 with the public LIBERO datasets' features. Only successful episodes are saved."
+        ),
+    )
+    parser.add_argument("--suite", required=True, help="LIBERO suite, e.g. libero_object, libero_spatial.")
+    parser.add_argument(
+        "--task-ids", type=int, nargs="+", required=True, help="Task ids of the suite (space separated)."
+    )
+    parser.add_argument("--episodes-per-task", type=int, default=1, help="Episodes per task (default 1).")
+    parser.add_argument(
+        "--start-init-state", type=int, default=0, help="First fixed initial state index (default 0)."
+    )
+    parser.add_argument("--image-size", type=int, default=128, help="Camera height and width (default 128).")
+    parser.add_argument("--output-dir", required=True, help="Dataset root folder.")
+    parser.add_argument(
+        "--repo-id", default=DEFAULT_REPO_ID, help=f"Dataset repo id (default {DEFAULT_REPO_ID})."
+    )
+    parser.add_argument(
+        "--perturb",
+        choices=PERTURB_LEVELS,
+        default="none",
+        help="Perturb the executed actions (d1/d2/d3); the recorded action is the expert's own command.",
+    )
+    parser.add_argument(
+        "--max-steps", type=int, default=None, help="Step limit per episode (default: the suite's horizon)."
+    )
+    parser.add_argument(
+        "--assets-dir",
+        default=None,
+        help="LIBERO assets folder (default: $LEROBOT_DSVLA_LIBERO_ASSETS, else hf-libero's Hub download).",
+    )
+    parser.add_argument("--seed", type=int, default=0, help="Base reset seed (default 0).")
+    parser.add_argument("--use-videos", action="store_true", help="Store cameras as MP4 videos (slower).")
+    parser.add_argument("--overwrite", action="store_true", help="Replace a non-empty --output-dir.")
+    parser.add_argument(
+        "--soft-reset",
+        action="store_true",
+        help="Reuse the simulator between episodes (faster; LeRobot's default is a hard reset).",
+    )
+    parser.add_argument("--no-progress", action="store_true", help="Hide the progress bar.")
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Entry point of ``lerobot-dsvla-record``; returns the exit status."""
+    args = build_parser().parse_args(argv)
+    logging.basicConfig(level=logging.INFO, format="%(message)s")
+    try:
+        summary = record_dataset(
+            suite=args.suite,
+            task_ids=args.task_ids,
+            output_dir=args.output_dir,
+            episodes_per_task=args.episodes_per_task,
+            start_init_state=args.start_init_state,
+            image_size=args.image_size,
+            repo_id=args.repo_id,
+            perturb=args.perturb,
+            max_steps=args.max_steps,
+            assets_dir=args.assets_dir,
+            seed=args.seed,
+            use_videos=args.use_videos,
+            overwrite=args.overwrite,
+            hard_reset=not args.soft_reset,
+            progress=not args.no_progress,
+        )
+    except (FileExistsError, FileNotFoundError, ValueError) as err:
+        print(f"lerobot-dsvla-record: error: {err}", file=sys.stderr)
+        return 2
+    total = summary.n_saved + summary.n_failed
+    print(
+        f"Recorded {summary.n_saved}/{total} successful episodes in {summary.wall_time_s:.1f} s "
+        f"({summary.n_failed} failed, not saved) -> {summary.root}"
+    )
+    if summary.failures:
+        print("Failed (task_id, init_state): " + ", ".join(f"({t}, {s})" for t, s in summary.failures))
+    if summary.n_saved == 0:
+        print(
+            "lerobot-dsvla-record: error: no expert episode succeeded, so no dataset was written. Check "
+            "that the expert supports these tasks (lerobot_dsvla.tools.expert.SUPPORTED_TASKS) and that "
+            "--max-steps is long enough.",
+            file=sys.stderr,
+        )
+        return 1
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,98 @@
+"""Scripted LIBERO expert: succeeds from fixed initial states (physics only, no rendering)."""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+
+from lerobot_dsvla.tools.expert import SUPPORTED_TASKS, ScriptedExpert, raw_env_of, supports
+
+SETTLE_STEPS = 10  # LeRobot's LiberoEnv no-ops after each reset
+
+
+def test_supports_and_unsupported_goal() -> None:
+    assert supports("libero_object", 0)
+    assert not supports("libero_object", 999)
+    assert not supports("no_such_suite", 0)
+    with pytest.raises(ValueError, match="pick-and-place"):
+        ScriptedExpert([["open", "wooden_cabinet_1_middle_region"]])
+    with pytest.raises(ValueError, match="turnon"):
+        ScriptedExpert([["in", "a_1", "b_1"], ["turnon", "flat_stove_1"]])
+
+
+def test_raw_env_of_rejects_unbuilt_env() -> None:
+    class Unbuilt:
+        _env = None
+
+    with pytest.raises(ValueError, match="reset"):
+        raw_env_of(Unbuilt())
+
+
+def _physics_env(suite_name: str, task_id: int) -> tuple[Any, np.ndarray]:
+    """hf-libero's ControlEnv without cameras: the expert reads only state, so skip rendering."""
+    from lerobot_dsvla.envs.libero_setup import prepare_libero
+
+    prepare_libero()
+    from lerobot.envs.libero import get_task_init_states
+    from libero.libero import benchmark, get_libero_path
+    from libero.libero.envs.env_wrapper import ControlEnv
+
+    suite = benchmark.get_benchmark_dict()[suite_name]()
+    task = suite.get_task(task_id)
+    bddl = os.path.join(get_libero_path("bddl_files"), task.problem_folder, task.bddl_file)
+    env = ControlEnv(
+        bddl_file_name=bddl,
+        use_camera_obs=False,
+        has_offscreen_renderer=False,
+        control_freq=20,
+        hard_reset=False,
+    )
+    env.reset()
+    return env, get_task_init_states(suite, task_id)
+
+
+def _run_episodes(
+    suite_name: str, task_id: int, init_states: list[int], max_steps: int = 400
+) -> list[int | None]:
+    env, states = _physics_env(suite_name, task_id)
+    lengths: list[int | None] = []
+    try:
+        for k in init_states:
+            env.reset()
+            obs = env.set_init_state(states[k % len(states)])
+            for _ in range(SETTLE_STEPS):
+                obs, *_ = env.step([0, 0, 0, 0, 0, 0, -1])
+            expert = ScriptedExpert.from_env(env)
+            length = None
+            for step in range(max_steps):
+                action = expert.act(obs)
+                assert action.shape == (7,) and action.dtype == np.float32
+                assert np.all(np.abs(action) <= 1.0) and np.all(action[3:6] == 0.0)
+                obs, *_ = env.step(action)
+                if env.check_success():
+                    length = step + 1
+                    break
+            lengths.append(length)
+    finally:
+        env.close()
+    return lengths
+
+
+@pytest.mark.libero
+def test_expert_solves_libero_object_task0(libero_assets: Path) -> None:
+    lengths = _run_episodes("libero_object", 0, [0, 1])
+    assert all(n is not None for n in lengths), lengths
+
+
+@pytest.mark.libero
+@pytest.mark.slow
+@pytest.mark.parametrize(
+    ("suite", "task_id"), [(suite, task_id) for suite, ids in SUPPORTED_TASKS.items() for task_id in ids]
+)
+def test_expert_solves_supported_tasks(libero_assets: Path, suite: str, task_id: int) -> None:
+    lengths = _run_episodes(suite, task_id, list(range(5)), max_steps=520)
+    assert sum(n is not None for n in lengths) >= 4, lengths
