@@ -33,6 +33,11 @@ from typing import Any
 logger = logging.getLogger(__name__)
 
 # The tiny CPU setting (also in configs/policy/dsvla_tiny_cpu.json; a test keeps the two equal).
+# Two departures from the paper's setting, both for learning within minutes of CPU training
+# (measured on the quickstart's demonstrations, L1 of the final round after 400 steps):
+# gradients cross the round boundary (tbptt_steps=16: 0.15 against 0.42 with the cut at 8, where
+# round 1 cannot shape the neuron states it inherits) and a wider surrogate (slope 5: 0.131 against
+# 0.169 at 600 steps).
 TINY_CPU_POLICY: dict[str, Any] = {
     "type": "dsvla",
     "vlm_torch_dtype": "float32",
@@ -50,6 +55,8 @@ TINY_CPU_POLICY: dict[str, Any] = {
     "head_num_layers": 3,
     "head_num_branches": 2,
     "use_inhibitory_gate": True,
+    "tbptt_steps": 16,
+    "surrogate_slope": 5.0,
     "optimizer_lr": 1e-3,
     "optimizer_lr_vlm": 1e-3,
     "scheduler_warmup_steps": 50,
@@ -69,7 +76,7 @@ class QuickstartConfig:
     task_id: int = 0
     demos: int = 20
     image_size: int = 64
-    train_steps: int = 1500
+    train_steps: int = 2000
     batch_size: int = 16
     eval_episodes: int = 5
     levels: list[str] = field(default_factory=lambda: ["none", "d1", "d2", "d3"])
