@@ -11,18 +11,18 @@ find_python() {
     python_ok "$PYTHON" && { echo "$PYTHON"; return; }
     echo "PYTHON=$PYTHON is not Python >= 3.12" >&2; exit 1
   fi
-  for candidate in python3.13 python3.12 python3 python; do
+  # Python 3.12 first (the version LeRobot 0.6 and hf-libero are built and tested for), then newer.
+  local pyenv_pythons=()
+  if command -v pyenv >/dev/null 2>&1; then
+    for version in $(pyenv versions --bare 2>/dev/null | grep -E '^3\.1[2-9](\.[0-9]+)?$' | sort -V); do
+      pyenv_pythons+=("$(pyenv root)/versions/$version/bin/python")
+    done
+  fi
+  for candidate in python3.12 "${pyenv_pythons[@]}" python3.13 python3 python; do
     if command -v "$candidate" >/dev/null 2>&1 && python_ok "$candidate"; then
       command -v "$candidate"; return
     fi
   done
-  # pyenv installs that are not the default interpreter.
-  if command -v pyenv >/dev/null 2>&1; then
-    for version in $(pyenv versions --bare 2>/dev/null | grep -E '^3\.1[2-9]' | sort -Vr); do
-      path="$(pyenv root)/versions/$version/bin/python"
-      python_ok "$path" && { echo "$path"; return; }
-    done
-  fi
   echo "No Python >= 3.12 found (LeRobot 0.6 needs it). Install one, or set PYTHON=/path/to/python3.12." >&2
   exit 1
 }
