@@ -121,3 +121,26 @@ def test_failed_cell_names_its_log(tmp_path):
 def test_cli_reports_errors_without_traceback(tmp_path, capsys):
     assert main(["--policy", "bad", "--output-dir", str(tmp_path)]) == 1
     assert "NAME=PATH" in capsys.readouterr().err
+
+
+def test_report_dir_turns_complete_cells_into_the_report(tmp_path):
+    cfg = config(tmp_path / "bench", policies=[PolicySpec("a", "ckpt/a")], suites=["libero_object"])
+    for cell in plan_cells(cfg):
+        cell.folder.mkdir(parents=True)
+        successes = [True, False, True] if cell.level == "none" else [False, False, True]
+        info = {"per_task": [{"task_group": cell.suite, "task_id": 0, "metrics": {"successes": successes}}]}
+        (cell.folder / "eval_info.json").write_text(json.dumps(info))
+        meta = {
+            "policy": "a",
+            "level": cell.level,
+            "suite": cell.suite,
+            "complete": True,
+            "n_episodes_per_task": 3,
+        }
+        (cell.folder / "cell.json").write_text(json.dumps(meta))
+    args = ["--policy", "a=ckpt/a", "--suites", "libero_object", "--levels", "none,d1", "--n-episodes", "3",
+            "--output-dir", str(tmp_path / "bench"), "--report-dir", str(tmp_path / "report")]  # fmt: skip
+    assert main(args) == 0
+    summary = json.loads((tmp_path / "report" / "summary.json").read_text())
+    assert summary["a"]["none"]["libero_object"]["success_rate"] == pytest.approx(200 / 3)
+    assert summary["a"]["d1"]["average"] == pytest.approx(100 / 3)

@@ -333,6 +333,17 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--seed", type=int, default=1000, help="Evaluation seed (episode i uses seed + i).")
     parser.add_argument("--assets-dir", default=None, help="Local LIBERO assets folder.")
     parser.add_argument(
+        "--record-dynamics",
+        action="store_true",
+        help="DS-VLA policies also write per-step head dynamics (firing rates, gate, branch states).",
+    )
+    parser.add_argument(
+        "--report-dir",
+        type=Path,
+        default=None,
+        help="Also write the report (lerobot-dsvla-report) of --output-dir there when the cells are done.",
+    )
+    parser.add_argument(
         "--eval-arg",
         action="append",
         default=[],
@@ -368,6 +379,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     except BenchmarkError as err:
         print(f"lerobot-dsvla-benchmark: {err}", file=sys.stderr)
         return 1
+    if args.report_dir is not None:
+        from lerobot_dsvla.analysis.report import main as report_main
+
+        return report_main([str(config.output_dir), "--output-dir", str(args.report_dir)])
     print(
         f"{len(cells)} cell(s) complete under {config.output_dir}. "
         f"Next: lerobot-dsvla-report {config.output_dir} --output-dir REPORT_DIR"
