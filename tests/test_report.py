@@ -393,3 +393,17 @@ def test_dynamics_load_and_plot(tmp_path):
         load_dynamics(tmp_path / "sub")
     with pytest.raises(RecordsError, match="does not exist"):
         load_dynamics(tmp_path / "missing")
+
+
+def test_ablation_pair_ignores_mlp_head_policies():
+    from lerobot_dsvla.analysis.records import Cell
+    from lerobot_dsvla.analysis.report import detect_ablation
+
+    def cell(policy: str, gate: bool, head: str) -> Cell:
+        info = {"type": "dsvla", "use_inhibitory_gate": gate, "head_type": head}
+        return Cell(policy=policy, level="none", suite="libero_object", shards=[(0, 1)], n_episodes=1,
+                    n_successes=0, episodes=[], policy_info=info, policy_path="", task_ids=[0], folders=[])  # fmt: skip
+
+    cells = [cell("gated", True, "dendritic"), cell("ungated", False, "dendritic"), cell("mlp", True, "mlp")]
+    assert detect_ablation(cells) == ("gated", "ungated")
+    assert detect_ablation(cells[:1] + cells[2:]) is None

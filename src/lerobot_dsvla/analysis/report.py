@@ -193,12 +193,12 @@ def summary(cells: Sequence[Cell]) -> dict[str, dict[str, dict[str, Any]]]:
 
 
 def detect_ablation(cells: Sequence[Cell]) -> tuple[str, str] | None:
-    """``(gated, ungated)`` when exactly one dsvla policy has the gate on and one has it off."""
+    """``(gated, ungated)`` when exactly one spiking-head dsvla policy has the gate on and one has it
+    off (an MLP-head dsvla policy has no inhibitory gate, whatever its config field says)."""
     info = {c.policy: c.policy_info for c in cells}
-    gated = [p for p, i in info.items() if i.get("type") == "dsvla" and i.get("use_inhibitory_gate") is True]
-    ungated = [
-        p for p, i in info.items() if i.get("type") == "dsvla" and i.get("use_inhibitory_gate") is False
-    ]
+    spiking = {p: i for p, i in info.items() if i.get("type") == "dsvla" and i.get("head_type") != "mlp"}
+    gated = [p for p, i in spiking.items() if i.get("use_inhibitory_gate") is True]
+    ungated = [p for p, i in spiking.items() if i.get("use_inhibitory_gate") is False]
     return (gated[0], ungated[0]) if len(gated) == 1 and len(ungated) == 1 else None
 
 
