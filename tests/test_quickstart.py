@@ -8,11 +8,10 @@ import pytest
 
 from lerobot_dsvla.tools.quickstart import main
 
-pytestmark = pytest.mark.libero
-
 LEVELS = ["none", "d1", "d2", "d3"]
 
 
+@pytest.mark.libero
 def test_quickstart_runs_end_to_end_and_resumes(tmp_path, libero_assets, capsys):
     out = tmp_path / "quickstart"
     args = [
@@ -42,3 +41,19 @@ def test_quickstart_runs_end_to_end_and_resumes(tmp_path, libero_assets, capsys)
     assert main(args) == 0
     assert printed.count("running") == 5
     assert capsys.readouterr().out.count("complete, skipped") == 5
+
+
+def test_assets_default_to_a_sibling_shared_folder(tmp_path, monkeypatch):
+    from lerobot_dsvla.envs.libero_setup import ASSETS_ENV_VAR, REQUIRED_ASSET_SUBDIRS
+    from lerobot_dsvla.tools.quickstart import default_assets_dir
+
+    repo = tmp_path / "repo"
+    repo.mkdir()
+    monkeypatch.chdir(repo)
+    monkeypatch.delenv(ASSETS_ENV_VAR, raising=False)
+    assert default_assets_dir() is None
+    for name in REQUIRED_ASSET_SUBDIRS:
+        (tmp_path / "shared" / "libero-assets" / name).mkdir(parents=True)
+    assert default_assets_dir() == str((tmp_path / "shared" / "libero-assets").resolve())
+    monkeypatch.setenv(ASSETS_ENV_VAR, "/somewhere/else")
+    assert default_assets_dir() is None  # the env reads the variable itself

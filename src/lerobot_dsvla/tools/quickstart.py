@@ -116,6 +116,7 @@ def subprocess_env(config: QuickstartConfig) -> dict[str, str]:
     """
     env = dict(os.environ)
     env.setdefault("MUJOCO_GL", "egl")
+    env.setdefault("HF_HUB_OFFLINE", "1")  # every stage reads local files only
     env["OMP_NUM_THREADS"] = str(config.torch_threads)
     env.setdefault("TOKENIZERS_PARALLELISM", "false")
     if config.assets_dir is not None:
@@ -296,6 +297,23 @@ def run_quickstart(config: QuickstartConfig) -> dict[str, float]:
     return timings
 
 
+# An offline checkout keeps the LIBERO assets in a `shared/` folder beside the repository.
+SIBLING_ASSETS = Path("..") / "shared" / "libero-assets"
+
+
+def default_assets_dir() -> str | None:
+    """Assets folder when none is given: ``$LEROBOT_DSVLA_LIBERO_ASSETS`` (read by the env itself),
+    else ``../shared/libero-assets`` if it holds the LIBERO asset folders, else None (hf-libero's
+    own download)."""
+    from lerobot_dsvla.envs.libero_setup import ASSETS_ENV_VAR, REQUIRED_ASSET_SUBDIRS
+
+    if os.environ.get(ASSETS_ENV_VAR):
+        return None
+    if all((SIBLING_ASSETS / name).is_dir() for name in REQUIRED_ASSET_SUBDIRS):
+        return str(SIBLING_ASSETS.resolve())
+    return None
+
+
 def build_parser() -> argparse.ArgumentParser:
     defaults = QuickstartConfig(output_dir=Path("."))
     parser = argparse.ArgumentParser(
@@ -343,6 +361,9 @@ def main(argv: Sequence[str] | None = None) -> int:
             overrides[key] = json.loads(value)
         except json.JSONDecodeError:
             overrides[key] = value
+    assets_dir = args.assets_dir or default_assets_dir()
+    if assets_dir is not None and args.assets_dir is None:
+        print(f"Using the LIBERO assets in {assets_dir}")
     config = QuickstartConfig(
         output_dir=args.output_dir,
         suite=args.suite,
@@ -356,7 +377,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         episode_length=args.episode_length,
         include_expert=not args.no_expert,
         torch_threads=args.torch_threads,
-        assets_dir=args.assets_dir,
+        assets_dir=assets_dir,
         seed=args.seed,
         policy_overrides=overrides,
     )
