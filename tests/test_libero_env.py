@@ -167,6 +167,19 @@ def test_lerobot_eval_runs_a_builtin_policy_under_perturbation(
     assert list(out.glob("videos/*/*.mp4")), "lerobot-eval wrote no video"
     records = [json.loads(line) for f in out.glob("episodes-*.jsonl") for line in f.read_text().splitlines()]
     assert len(records) == 1 and records[0]["level"] == "d2"
+    record = records[0]
+    per_step = ("policy_actions", "executed_actions", "perturbed", "eef_pos", "loop_ms", "env_ms", "gap_ms",
+                "inference_ms")  # fmt: skip
+    documented = {"format_version", "suite", "task_id", "level", "env_index", "episode_key", "seeded", "success",
+                  "success_step", "n_steps", "ended_by", "truncated", "eef_pos_initial", *per_step}  # fmt: skip
+    assert set(record) == documented
+    assert record["n_steps"] == 40 and record["seeded"] and record["episode_key"] == 1000
+    for key in per_step:
+        assert len(record[key]) == record["n_steps"], key
+    assert all(len(a) == 7 for a in record["executed_actions"]) and all(
+        len(p) == 3 for p in record["eef_pos"]
+    )
+    assert all(ms > 0 for ms in record["loop_ms"])
     perturbed = records[0]["perturbed"]
     assert perturbed[:10] == [False] * 10 and all(perturbed[10:35])
     assert all(a[6] == 1.0 for a in records[0]["executed_actions"][10:28])  # forced closed
