@@ -332,7 +332,14 @@ def perturb_action(
         ``gripper_overridden`` (bool), ``noise`` (float64 array of the 6 values added to dims 0-5,
         zeros outside the window).
     """
-    executed = validate_action(action)
+    return _apply_protocol(validate_action(action), step, protocol, rng)
+
+
+def _apply_protocol(
+    policy_action: np.ndarray, step: int, protocol: PerturbationProtocol, rng: np.random.Generator
+) -> tuple[np.ndarray, dict[str, Any]]:
+    """:func:`perturb_action` on an action that :func:`validate_action` already checked."""
+    executed = policy_action.copy()
     record: dict[str, Any] = {
         "active": False,
         "window_step": -1,
@@ -494,7 +501,7 @@ class ActionPerturbationWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
         if self._rng is None:
             raise gym.error.ResetNeeded("Call reset() before step() on ActionPerturbationWrapper.")
         policy_action = validate_action(action)
-        executed, record = perturb_action(policy_action, self.policy_step, self.protocol, self._rng)
+        executed, record = _apply_protocol(policy_action, self.policy_step, self.protocol, self._rng)
         obs, reward, terminated, truncated, info = self.env.step(executed)
         info = {
             **info,
