@@ -25,6 +25,19 @@ RECORD_FORMAT_VERSION = 1
 _DIGITS = 7  # decimals kept for actions and positions (float32 precision; keeps lines short)
 
 
+PER_STEP_FIELDS: tuple[str, ...] = (
+    "policy_actions",
+    "executed_actions",
+    "perturbed",
+    "eef_pos",
+    "loop_ms",
+    "env_ms",
+    "gap_ms",
+    "inference_ms",
+)
+"""Per-step lists of an episode record, each ``n_steps`` long (docs/records.md)."""
+
+
 def _floats(x: Any, digits: int = _DIGITS) -> list[float]:
     return [round(float(v), digits) for v in np.asarray(x, dtype=np.float64).ravel()]
 
@@ -153,14 +166,7 @@ class EpisodeRecorderWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
             "eef_pos_initial": _eef_pos(obs),
             "success_step": None,
             "truncated": False,
-            "policy_actions": [],
-            "executed_actions": [],
-            "perturbed": [],
-            "eef_pos": [],
-            "loop_ms": [],
-            "env_ms": [],
-            "gap_ms": [],
-            "inference_ms": [],
+            **{key: [] for key in PER_STEP_FIELDS},
         }
         self._finished = False
         # A forward before the reset belongs to no step of this episode (e.g. the batch forward
@@ -232,16 +238,7 @@ class EpisodeRecorderWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
             "truncated": ep["truncated"],
             "eef_pos_initial": ep["eef_pos_initial"],
         }
-        for key in (
-            "policy_actions",
-            "executed_actions",
-            "perturbed",
-            "eef_pos",
-            "loop_ms",
-            "env_ms",
-            "gap_ms",
-            "inference_ms",
-        ):
+        for key in PER_STEP_FIELDS:
             record[key] = ep[key]
         # One append per episode: no per-step I/O, and whole lines even with several writers.
         with self.output_path.open("a", encoding="utf-8") as f:
