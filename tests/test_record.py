@@ -15,6 +15,7 @@ from lerobot_dsvla.tools.record import (
     build_parser,
     dataset_features,
     main,
+    perturb_executed_actions,
     record_dataset,
 )
 
@@ -106,3 +107,31 @@ def test_all_failed_writes_nothing(
     err = capsys.readouterr().err
     assert "no expert episode succeeded" in err
     assert not root.exists()
+
+
+def test_action_noise_perturbs_only_the_executed_translation() -> None:
+    from tests.test_perturbation import RecordingEnv
+
+    horizon = 4000
+    inner = RecordingEnv(max_episode_steps=horizon)
+    env = perturb_executed_actions(inner, "none", 0.3, horizon, seed=5)
+    env.reset(seed=1)
+    command = np.array([0.2, -0.4, 0.1, 0.01, 0.0, -0.02, -1.0], dtype=np.float32)
+    for _ in range(horizon):
+        env.step(command.copy())
+    executed = np.stack(inner.actions)
+    deviation = executed[:, :3] - command[:3]
+    # Clipping to [-1, 1] barely touches these commands at std 0.3.
+    assert np.allclose(deviation.std(axis=0), 0.3, atol=0.02)
+    assert np.allclose(deviation.mean(axis=0), 0.0, atol=0.03)
+    assert np.array_equal(executed[:, 3:], np.broadcast_to(command[3:], (horizon, 4)))
+    assert perturb_executed_actions(inner, "none", 0.0, horizon, seed=5) is inner
+
+
+def test_action_noise_must_be_a_non_negative_std(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    with pytest.raises(ValueError, match="action_noise must be a finite std >= 0"):
+        record_dataset("libero_object", [0], tmp_path / "ds", action_noise=-0.1)
+    argv = ["--suite", "libero_object", "--task-ids", "0", "--output-dir", str(tmp_path / "ds")]
+    assert main([*argv, "--action-noise", "nan", "--no-progress"]) == 2
+    assert "action_noise" in capsys.readouterr().err
+    assert not (tmp_path / "ds").exists()

@@ -14,6 +14,12 @@ executed actions pass through :class:`~lerobot_dsvla.envs.ActionPerturbationWrap
 *recorded* action stays the expert's own command: the dataset then shows how the expert recovers
 from perturbations, never the corrupted actions themselves.
 
+``--action-noise STD`` injects zero-mean Gaussian noise of that std (in action units) into the
+executed translation at every step, again recording the expert's clean command (noise injection in
+the manner of DART, Laskey et al. 2017). A policy cloned from clean demonstrations only ever sees
+the expert's smooth path and has no example of returning to it once its own small errors push it
+off; noisy executions give it those examples at no labelling cost.
+
 Example:
     lerobot-dsvla-record --suite libero_object --task-ids 0 --episodes-per-task 5 \\
         --output-dir data/libero_object_expert --image-size 128
@@ -133,6 +139,7 @@ def record_dataset(
     image_size: int = 128,
     repo_id: str = DEFAULT_REPO_ID,
     perturb: str = "none",
+    action_noise: float = 0.0,
     max_steps: int | None = None,
     assets_dir: str | Path | None = None,
     seed: int = 0,
@@ -153,6 +160,8 @@ def record_dataset(
         repo_id: Repo id stored in the dataset metadata.
         perturb: Action-perturbation level applied to executed actions ("none", "d1", "d2", "d3");
             the recorded action is always the expert's own command.
+        action_noise: Std of Gaussian noise added to the executed translation (dims 0-2, action
+            units) at every step; the recorded action stays the expert's command. 0 disables it.
         max_steps: Policy-step limit per episode; defaults to the suite's horizon (``PAPER_HORIZONS``).
         assets_dir: LIBERO assets folder (see :func:`~lerobot_dsvla.envs.libero_setup.prepare_libero`).
         seed: Base seed; episode ``i`` (counted over the whole run) resets with ``seed + i``.
@@ -172,6 +181,8 @@ def record_dataset(
 
     if perturb not in PERTURB_LEVELS:
         raise ValueError(f"perturb must be one of {PERTURB_LEVELS}, got {perturb!r}.")
+    if not np.isfinite(action_noise) or action_noise < 0:
+        raise ValueError(f"action_noise must be a finite std >= 0 (action units), got {action_noise!r}.")
     if episodes_per_task < 1:
         raise ValueError(f"episodes_per_task must be >= 1, got {episodes_per_task}.")
     if image_size < 8:
@@ -219,11 +230,7 @@ def record_dataset(
                 control_mode=env_cfg.control_mode,
                 **gym_kwargs,
             )
-            env: Any = base
-            if perturb != "none":
-                from lerobot_dsvla.envs.perturbation import ActionPerturbationWrapper
-
-                env = ActionPerturbationWrapper(base, perturb, horizon=horizon)
+            env = perturb_executed_actions(base, perturb, action_noise, horizon, seed)
             instruction = base.task_description
             try:
                 for k in range(episodes_per_task):
@@ -276,6 +283,31 @@ def record_dataset(
     return summary
 
 
+def perturb_executed_actions(base: Any, perturb: str, action_noise: float, horizon: int, seed: int) -> Any:
+    """Wrap ``base`` so that its executed actions carry the requested perturbations.
+
+    Args:
+        base: The env the expert acts in (7-d actions).
+        perturb: Perturbation level ("none", "d1", "d2", "d3"), applied outermost.
+        action_noise: Std of the per-step Gaussian noise on the executed translation (0: none),
+            applied innermost, so a level's overrides are noisy too, as the policy's would be.
+        horizon: Episode length in policy steps (the noise lasts all of it).
+        seed: Base seed of the noise's generator (combined with each reset's seed).
+
+    Returns:
+        ``base`` itself when nothing is perturbed, else the wrapped env.
+    """
+    from lerobot_dsvla.envs.perturbation import ActionPerturbationWrapper, PerturbationProtocol
+
+    env: Any = base
+    if action_noise > 0:
+        noise = PerturbationProtocol(start=0, length=horizon, translation_std=action_noise, seed=seed)
+        env = ActionPerturbationWrapper(env, noise, horizon=horizon)
+    if perturb != "none":
+        env = ActionPerturbationWrapper(env, perturb, horizon=horizon)
+    return env
+
+
 def build_parser() -> argparse.ArgumentParser:
     """The command-line interface of ``lerobot-dsvla-record``."""
     parser = argparse.ArgumentParser(
@@ -303,6 +335,15 @@ def build_parser() -> argparse.ArgumentParser:
         choices=PERTURB_LEVELS,
         default="none",
         help="Perturb the executed actions (d1/d2/d3); the recorded action is the expert's own command.",
+    )
+    parser.add_argument(
+        "--action-noise",
+        type=float,
+        default=0.0,
+        help=(
+            "Std of Gaussian noise added to the executed translation at every step (action units, "
+            "e.g. 0.3); the recorded action is the expert's own command (default 0: none)."
+        ),
     )
     parser.add_argument(
         "--max-steps", type=int, default=None, help="Step limit per episode (default: the suite's horizon)."
@@ -338,6 +379,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             image_size=args.image_size,
             repo_id=args.repo_id,
             perturb=args.perturb,
+            action_noise=args.action_noise,
             max_steps=args.max_steps,
             assets_dir=args.assets_dir,
             seed=args.seed,
