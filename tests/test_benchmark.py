@@ -61,6 +61,7 @@ def test_more_shards_than_tasks_skips_empty_cells(tmp_path):
         ({"shard": (0, 11)}, "N <= 10"),
         ({"n_episodes": 0}, "n-episodes"),
         ({"policies": [PolicySpec("a", "x"), PolicySpec("a", "y")]}, "unique"),
+        ({"jobs": 0}, "--jobs must be an integer >= 1"),
     ],
 )
 def test_bad_configurations_are_refused(tmp_path, overrides, match):
@@ -116,6 +117,42 @@ def test_failed_cell_names_its_log(tmp_path):
         run_benchmark(cfg, show_progress=False)
     (cell,) = plan_cells(cfg)
     assert not is_complete(cell)
+
+
+def test_jobs_run_cells_concurrently_each_once(tmp_path, monkeypatch):
+    import threading
+
+    import lerobot_dsvla.benchmark.run as run_module
+
+    cfg = config(tmp_path, jobs=2)  # 8 cells
+    lock = threading.Lock()
+    both_running = threading.Barrier(2, timeout=30)  # raises if two cells never overlap
+    running, peak, seen = [0], [0], []
+
+    def fake_run_cell(config, cell):
+        with lock:
+            running[0] += 1
+            peak[0] = max(peak[0], running[0])
+            seen.append(cell.folder)
+        if len(seen) <= 2:
+            both_running.wait()
+        with lock:
+            running[0] -= 1
+        return {"wall_s": 0.0}
+
+    monkeypatch.setattr(run_module, "run_cell", fake_run_cell)
+    cells = run_benchmark(cfg, show_progress=False)
+    assert sorted(seen) == sorted(c.folder for c in cells) and len(seen) == 8
+    assert peak[0] == 2
+
+
+def test_parallel_failures_are_raised_after_the_running_cells(tmp_path):
+    cfg = config(tmp_path, policies=[PolicySpec("a", str(tmp_path / "none-a")), PolicySpec("b", str(tmp_path / "none-b"))],
+                 suites=["libero_object"], levels=["none"], n_episodes=1, jobs=2)  # fmt: skip
+    with pytest.raises(BenchmarkError, match=r"(?s)/ none / libero_object failed.*eval\.log"):
+        run_benchmark(cfg, show_progress=False)
+    cells = plan_cells(cfg)
+    assert all((c.folder / "eval.log").is_file() and not is_complete(c) for c in cells)
 
 
 def test_cli_reports_errors_without_traceback(tmp_path, capsys):

@@ -10,7 +10,8 @@ Each cell (policy x level x suite [x shard]) is one ``lerobot-eval`` run on the
 
 A run is resumable: complete cells are skipped, an interrupted cell is started again from scratch.
 ``--shard K/N`` splits every suite's tasks over N jobs (task ``t`` goes to shard ``t mod N``), so
-a job array covers the full protocol; ``lerobot-dsvla-report`` merges the shards.
+a job array covers the full protocol; ``lerobot-dsvla-report`` merges the shards. ``--jobs N``
+runs N cells at once on one machine (each is its own process; LIBERO renders on one core).
 
 Policies are ``NAME=PATH`` pairs (a checkpoint folder or Hub id of any LeRobot policy), or
 ``NAME=expert`` for the scripted expert as a reference row.
@@ -110,6 +111,7 @@ class BenchmarkConfig:
     assets_dir: str | None = None
     record_dynamics: bool = False
     extra_eval_args: list[str] = field(default_factory=list)
+    jobs: int = 1
 
     def __post_init__(self) -> None:
         unknown = [lv for lv in self.levels if lv not in PERTURBATION_PRESETS]
@@ -125,6 +127,8 @@ class BenchmarkConfig:
             )
         if self.n_episodes < 1:
             raise BenchmarkError(f"--n-episodes must be >= 1, got {self.n_episodes}.")
+        if isinstance(self.jobs, bool) or not isinstance(self.jobs, int) or self.jobs < 1:
+            raise BenchmarkError(f"--jobs must be an integer >= 1 (cells run at once), got {self.jobs!r}.")
         names = [p.name for p in self.policies]
         if len(set(names)) != len(names):
             raise BenchmarkError(f"Policy names must be unique, got {names}.")
@@ -257,11 +261,19 @@ def run_cell(config: BenchmarkConfig, cell: Cell) -> dict[str, Any]:
 
 
 def run_benchmark(config: BenchmarkConfig, show_progress: bool = True) -> list[Cell]:
-    """Run every cell of the shard that is not complete yet.
+    """Run every cell of the shard that is not complete yet, ``config.jobs`` at a time.
+
+    With several jobs, a failing cell does not stop the others already running; the first failure
+    is raised once they are done (their results are kept, so a rerun resumes after them).
 
     Returns:
         The cells of this shard (all complete on return).
+
+    Raises:
+        BenchmarkError: If a cell's evaluation failed.
     """
+    from concurrent.futures import FIRST_EXCEPTION, ThreadPoolExecutor, wait
+
     from tqdm.auto import tqdm
 
     cells = plan_cells(config)
@@ -269,14 +281,41 @@ def run_benchmark(config: BenchmarkConfig, show_progress: bool = True) -> list[C
     skipped = len(cells) - len(todo)
     if skipped:
         logger.info("Skipping %d complete cell(s).", skipped)
-    bar = tqdm(todo, desc="benchmark cells", unit="cell", disable=not show_progress)
-    for cell in bar:
-        bar.set_postfix_str(f"{cell.policy.name}/{cell.level}/{cell.suite}")
-        meta = run_cell(config, cell)
+    bar = tqdm(total=len(todo), desc="benchmark cells", unit="cell", disable=not show_progress)
+
+    def finished(cell: Cell, meta: dict[str, Any]) -> None:
+        bar.update(1)
         bar.write(
             f"done {cell.policy.name}/{cell.level}/{cell.suite} in {meta['wall_s']:.0f} s -> {cell.folder}"
         )
-    return cells
+
+    try:
+        if config.jobs == 1:
+            for cell in todo:
+                bar.set_postfix_str(f"{cell.policy.name}/{cell.level}/{cell.suite}")
+                finished(cell, run_cell(config, cell))
+            return cells
+        # Threads suffice: every cell is a subprocess; the threads only wait on them.
+        with ThreadPoolExecutor(max_workers=config.jobs) as pool:
+            futures = {pool.submit(run_cell, config, cell): cell for cell in todo}
+            pending = set(futures)
+            while pending:
+                done, pending = wait(pending, return_when=FIRST_EXCEPTION)
+                failed = [f for f in done if f.exception() is not None]
+                for future in done:
+                    if future.exception() is None:
+                        finished(futures[future], future.result())
+                if failed:
+                    for future in pending:
+                        future.cancel()  # not started yet; the running ones finish
+                    wait(pending)
+                    for future in pending:
+                        if not future.cancelled() and future.exception() is None:
+                            finished(futures[future], future.result())
+                    raise failed[0].exception()
+        return cells
+    finally:
+        bar.close()
 
 
 def _parse_shard(text: str) -> tuple[int, int]:
@@ -318,6 +357,12 @@ def build_parser() -> argparse.ArgumentParser:
     )
     parser.add_argument(
         "--shard", type=_parse_shard, default=(0, 1), help="K/N: this job's share of the tasks."
+    )
+    parser.add_argument(
+        "--jobs",
+        type=int,
+        default=1,
+        help="Cells evaluated at once, each in its own process (default 1; up to the CPU cores).",
     )
     parser.add_argument(
         "--batch-size", type=int, default=1, help="Parallel envs per task (--eval.batch_size)."
@@ -374,6 +419,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             assets_dir=args.assets_dir,
             record_dynamics=args.record_dynamics,
             extra_eval_args=args.eval_arg,
+            jobs=args.jobs,
         )
         cells = run_benchmark(config)
     except BenchmarkError as err:

@@ -83,6 +83,7 @@ class QuickstartConfig:
     episode_length: int | None = None
     include_expert: bool = True
     torch_threads: int = 1
+    eval_jobs: int = field(default_factory=lambda: min(2, os.cpu_count() or 1))
     assets_dir: str | None = None
     seed: int = 1000
     policy_overrides: dict[str, Any] = field(default_factory=dict)
@@ -269,6 +270,7 @@ def run_quickstart(config: QuickstartConfig) -> dict[str, float]:
                     assets_dir=config.assets_dir,
                     record_dynamics=True,
                     extra_eval_args=["--env.hard_reset=false"],
+                    jobs=config.eval_jobs,
                 )
             )
         finally:
@@ -335,6 +337,12 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--episode-length", type=int, default=None, help="Override the suite's horizon.")
     parser.add_argument("--no-expert", action="store_true", help="Leave the expert's reference row out.")
     parser.add_argument("--torch-threads", type=int, default=defaults.torch_threads)
+    parser.add_argument(
+        "--eval-jobs",
+        type=int,
+        default=defaults.eval_jobs,
+        help=f"Benchmark cells evaluated at once (default {defaults.eval_jobs}: up to 2 CPU cores).",
+    )
     parser.add_argument("--assets-dir", default=None, help="Local LIBERO assets folder.")
     parser.add_argument("--seed", type=int, default=defaults.seed)
     parser.add_argument(
@@ -377,6 +385,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         episode_length=args.episode_length,
         include_expert=not args.no_expert,
         torch_threads=args.torch_threads,
+        eval_jobs=args.eval_jobs,
         assets_dir=assets_dir,
         seed=args.seed,
         policy_overrides=overrides,
