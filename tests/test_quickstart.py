@@ -23,6 +23,8 @@ def test_quickstart_runs_end_to_end_and_resumes(tmp_path, libero_assets, capsys)
     assert str(out / "report" / "report.md") in printed
     for stage in ("backbone", "data", "train", "benchmark", "report"):
         assert (out / stage / ".complete.json").is_file(), stage
+    data_marker = json.loads((out / "data" / ".complete.json").read_text())
+    assert data_marker["action_noise"] == 0.3 and data_marker["n_saved"] == 2
     summary = json.loads((out / "report" / "summary.json").read_text())
     assert set(summary) == {"dsvla_tiny", "scripted_expert"}
     for policy in summary.values():

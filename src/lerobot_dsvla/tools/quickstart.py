@@ -4,7 +4,8 @@ Stages, each in its own folder under ``--output-dir`` and skipped when already c
 
 1. ``backbone/``  a tiny random Qwen2.5-VL with a locally built tokenizer (no download);
 2. ``data/``      scripted-expert demonstrations on one LIBERO task, recorded from initial
-   states the evaluation does not use, into a LeRobotDataset v3;
+   states the evaluation does not use, into a LeRobotDataset v3, with noise injected into the
+   executed motion (the labels stay the expert's commands) so the policy learns to recover;
 3. ``train/``     DS-VLA trained on them with ``lerobot-train``;
 4. ``benchmark/`` ``lerobot-dsvla-benchmark``: the trained policy and the expert, clean and under
    d1-d3, through ``lerobot-eval`` on the ``libero_perturbed`` env;
@@ -37,14 +38,17 @@ logger = logging.getLogger(__name__)
 # (measured on the quickstart's demonstrations, L1 of the final round after 400 steps):
 # gradients cross the round boundary (tbptt_steps=16: 0.15 against 0.42 with the cut at 8, where
 # round 1 cannot shape the neuron states it inherits) and a wider surrogate (slope 5: 0.131 against
-# 0.169 at 600 steps).
+# 0.169 at 600 steps). A third: it executes whole chunks (n_action_steps=8, starVLA's LIBERO
+# setting). The cumulative-mean readout restarts each round, so a chunk's first action rests on one
+# membrane sample and is its least accurate (L1 0.14 against 0.08-0.11 for positions 1-7 on these
+# demonstrations); re-planning every step executes only that one.
 TINY_CPU_POLICY: dict[str, Any] = {
     "type": "dsvla",
     "vlm_torch_dtype": "float32",
     "device": "cpu",
     "image_size": 56,
     "chunk_size": 8,
-    "n_action_steps": 1,
+    "n_action_steps": 8,
     "state_history": 16,
     "query_dim": 64,
     "query_num_heads": 4,
@@ -75,6 +79,7 @@ class QuickstartConfig:
     suite: str = "libero_object"
     task_id: int = 0
     demos: int = 20
+    demo_noise: float = 0.3
     image_size: int = 64
     train_steps: int = 2000
     batch_size: int = 16
@@ -221,11 +226,18 @@ def run_quickstart(config: QuickstartConfig) -> dict[str, float]:
             repo_id="local/dsvla_quickstart",
             assets_dir=config.assets_dir,
             seed=config.seed + 10_000,
+            action_noise=config.demo_noise,
             # LIBERO's fixed initial states make a soft reset equivalent and skip rebuilding the scene.
             hard_reset=False,
         )
         timings["data"] = time.perf_counter() - start
-        _mark_done(data, wall_s=timings["data"], n_saved=summary.n_saved, n_failed=summary.n_failed)
+        _mark_done(
+            data,
+            wall_s=timings["data"],
+            n_saved=summary.n_saved,
+            n_failed=summary.n_failed,
+            action_noise=config.demo_noise,
+        )
         print(
             f"[data] {summary.n_saved} demonstrations saved, {summary.n_failed} failed expert episodes dropped"
         )
@@ -327,6 +339,15 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--suite", default=defaults.suite)
     parser.add_argument("--task-id", type=int, default=defaults.task_id)
     parser.add_argument("--demos", type=int, default=defaults.demos, help="Expert episodes to record.")
+    parser.add_argument(
+        "--demo-noise",
+        type=float,
+        default=defaults.demo_noise,
+        help=(
+            "Std of the noise injected into the expert's executed translation while recording "
+            f"(lerobot-dsvla-record --action-noise; default {defaults.demo_noise}, 0 for clean demos)."
+        ),
+    )
     parser.add_argument("--image-size", type=int, default=defaults.image_size, help="Camera resolution.")
     parser.add_argument("--train-steps", type=int, default=defaults.train_steps)
     parser.add_argument("--batch-size", type=int, default=defaults.batch_size)
@@ -377,6 +398,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         suite=args.suite,
         task_id=args.task_id,
         demos=args.demos,
+        demo_noise=args.demo_noise,
         image_size=args.image_size,
         train_steps=args.train_steps,
         batch_size=args.batch_size,
