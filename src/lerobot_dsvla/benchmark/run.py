@@ -272,7 +272,7 @@ def run_benchmark(config: BenchmarkConfig, show_progress: bool = True) -> list[C
     Raises:
         BenchmarkError: If a cell's evaluation failed.
     """
-    from concurrent.futures import FIRST_EXCEPTION, ThreadPoolExecutor, wait
+    from concurrent.futures import FIRST_COMPLETED, ThreadPoolExecutor, wait
 
     from tqdm.auto import tqdm
 
@@ -298,21 +298,21 @@ def run_benchmark(config: BenchmarkConfig, show_progress: bool = True) -> list[C
         # Threads suffice: every cell is a subprocess; the threads only wait on them.
         with ThreadPoolExecutor(max_workers=config.jobs) as pool:
             futures = {pool.submit(run_cell, config, cell): cell for cell in todo}
-            pending = set(futures)
+            pending, failures = set(futures), []
             while pending:
-                done, pending = wait(pending, return_when=FIRST_EXCEPTION)
-                failed = [f for f in done if f.exception() is not None]
+                done, pending = wait(pending, return_when=FIRST_COMPLETED)
                 for future in done:
+                    if future.cancelled():
+                        continue
                     if future.exception() is None:
                         finished(futures[future], future.result())
-                if failed:
+                    else:
+                        failures.append(future.exception())
+                if failures:
                     for future in pending:
                         future.cancel()  # not started yet; the running ones finish
-                    wait(pending)
-                    for future in pending:
-                        if not future.cancelled() and future.exception() is None:
-                            finished(futures[future], future.result())
-                    raise failed[0].exception()
+            if failures:
+                raise failures[0]
         return cells
     finally:
         bar.close()
