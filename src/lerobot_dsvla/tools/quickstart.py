@@ -73,7 +73,7 @@ DONE_MARKER = ".complete.json"
 
 @dataclass
 class QuickstartConfig:
-    """Sizes of the quickstart; the defaults finish in about 25 minutes on 2 CPU cores."""
+    """Sizes of the quickstart; the defaults finish in about 24 minutes on 2 CPU cores."""
 
     output_dir: Path
     suite: str = "libero_object"
