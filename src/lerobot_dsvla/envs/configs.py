@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import os
 from collections import defaultdict
+from collections.abc import Callable
 from dataclasses import dataclass
 from functools import partial
 from pathlib import Path
@@ -114,6 +115,40 @@ class LiberoPerturbedEnvConfig(LiberoEnv):
             return self.episode_length
         return PAPER_HORIZONS.get(suite, DEFAULT_HORIZON)
 
+    def base_env_fns(self, suite: Any, suite_name: str, task_id: int, n_envs: int) -> list[Callable[[], Any]]:
+        """Factories of LeRobot's own ``LiberoEnv`` for one task, as this config sets it up, unwrapped.
+
+        Call :func:`~lerobot_dsvla.envs.libero_setup.prepare_libero` first in the calling process:
+        this imports hf-libero.
+
+        Args:
+            suite: The LIBERO benchmark object of ``suite_name`` (``lerobot.envs.libero._get_suite``).
+            suite_name: Suite name, e.g. ``"libero_object"`` (sets the horizon, see :meth:`horizon_for`).
+            task_id: Task id within the suite.
+            n_envs: Number of factories (one per vector sub-env).
+
+        Returns:
+            ``n_envs`` callables, each building a fresh ``LiberoEnv``.
+        """
+        from lerobot.envs.libero import _make_env_fns
+        from lerobot.envs.utils import parse_camera_names
+
+        gym_kwargs = dict(self.gym_kwargs)
+        gym_kwargs.pop("task_ids", None)
+        return _make_env_fns(
+            suite=suite,
+            suite_name=suite_name,
+            task_id=task_id,
+            n_envs=n_envs,
+            camera_names=parse_camera_names(self.camera_name),
+            episode_length=self.horizon_for(suite_name),
+            init_states=self.init_states,
+            gym_kwargs=gym_kwargs,
+            control_mode=self.control_mode,
+            camera_name_mapping=self.camera_name_mapping,
+            is_libero_plus=self.is_libero_plus,
+        )
+
     def create_envs(self, n_envs: int, use_async_envs: bool = False) -> dict[str, dict[int, Any]]:
         """Build ``{suite: {task_id: vector env}}`` like LeRobot's LIBERO config, each sub-env wrapped
         with the perturbation (and, if asked, the episode recorder)."""
@@ -121,14 +156,12 @@ class LiberoPerturbedEnvConfig(LiberoEnv):
 
         prepare_libero(self.assets_dir)
         # Imported only now: importing LeRobot's LIBERO module imports hf-libero.
-        from lerobot.envs.libero import _get_suite, _make_env_fns, _select_task_ids
-        from lerobot.envs.utils import _LazyAsyncVectorEnv, parse_camera_names
+        from lerobot.envs.libero import _get_suite, _select_task_ids
+        from lerobot.envs.utils import _LazyAsyncVectorEnv
 
         if not isinstance(n_envs, int) or n_envs <= 0:
             raise ValueError(f"n_envs must be a positive int; got {n_envs}.")
-        gym_kwargs = dict(self.gym_kwargs)
-        task_ids_filter = gym_kwargs.pop("task_ids", None)
-        camera_names = parse_camera_names(self.camera_name)
+        task_ids_filter = self.gym_kwargs.get("task_ids")
         protocol = self.protocol
 
         out: dict[str, dict[int, Any]] = defaultdict(dict)
@@ -139,19 +172,7 @@ class LiberoPerturbedEnvConfig(LiberoEnv):
                 raise ValueError(f"No tasks selected for suite {suite_name!r} (it has {len(suite.tasks)}).")
             horizon = self.horizon_for(suite_name)
             for task_id in selected:
-                base_fns = _make_env_fns(
-                    suite=suite,
-                    suite_name=suite_name,
-                    task_id=task_id,
-                    n_envs=n_envs,
-                    camera_names=camera_names,
-                    episode_length=horizon,
-                    init_states=self.init_states,
-                    gym_kwargs=gym_kwargs,
-                    control_mode=self.control_mode,
-                    camera_name_mapping=self.camera_name_mapping,
-                    is_libero_plus=self.is_libero_plus,
-                )
+                base_fns = self.base_env_fns(suite, suite_name, task_id, n_envs)
                 fns = [
                     partial(
                         _make_wrapped_env,

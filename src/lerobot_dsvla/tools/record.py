@@ -196,23 +196,28 @@ def record_dataset(
 
     # Imported late: these import hf-libero, which prepare_libero made prompt- and Hub-free.
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
-    from lerobot.envs.configs import LiberoEnv as LiberoEnvConfig
-    from lerobot.envs.libero import LiberoEnv, _get_suite, _select_task_ids
+    from lerobot.envs.libero import _get_suite, _select_task_ids
     from tqdm.auto import tqdm
 
-    from lerobot_dsvla.envs.configs import DEFAULT_HORIZON, PAPER_HORIZONS
+    from lerobot_dsvla.envs.configs import LiberoPerturbedEnvConfig
     from lerobot_dsvla.tools.expert import ScriptedExpert, raw_observation
 
     t0 = time.perf_counter()
     suite_obj = _get_suite(suite)
     task_ids = _select_task_ids(len(suite_obj.tasks), task_ids)
-    horizon = int(max_steps) if max_steps is not None else PAPER_HORIZONS.get(suite, DEFAULT_HORIZON)
-    if horizon < 1:
-        raise ValueError(f"max_steps must be >= 1, got {horizon}.")
-    env_cfg = LiberoEnvConfig(task=suite, observation_height=image_size, observation_width=image_size)
+    if max_steps is not None and int(max_steps) < 1:
+        raise ValueError(f"max_steps must be >= 1, got {max_steps}.")
+    # The evaluation env's own config (unperturbed here: the wrappers below perturb), so recorded
+    # episodes see exactly the env, horizon and observation processing of lerobot-eval.
+    env_cfg = LiberoPerturbedEnvConfig(
+        task=suite,
+        observation_height=image_size,
+        observation_width=image_size,
+        episode_length=None if max_steps is None else int(max_steps),
+        hard_reset=hard_reset,
+    )
+    horizon = env_cfg.horizon_for(suite)
     view = _PolicyView(env_cfg)
-    gym_kwargs = dict(env_cfg.gym_kwargs)
-    gym_kwargs["hard_reset"] = hard_reset
 
     dataset: LeRobotDataset | None = None
     summary = RecordSummary(n_saved=0, n_failed=0, root=root, repo_id=repo_id, wall_time_s=0.0)
@@ -220,16 +225,8 @@ def record_dataset(
     bar = tqdm(total=len(task_ids) * episodes_per_task, desc="episodes", unit="ep", disable=not progress)
     try:
         for task_id in task_ids:
-            base = LiberoEnv(
-                task_suite=suite_obj,
-                task_id=task_id,
-                task_suite_name=suite,
-                episode_length=horizon,
-                camera_name=env_cfg.camera_name,
-                init_states=True,
-                control_mode=env_cfg.control_mode,
-                **gym_kwargs,
-            )
+            (make_base,) = env_cfg.base_env_fns(suite_obj, suite, task_id, n_envs=1)
+            base = make_base()
             env = perturb_executed_actions(base, perturb, action_noise, horizon, seed)
             instruction = base.task_description
             try:
