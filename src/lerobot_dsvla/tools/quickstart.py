@@ -34,14 +34,14 @@ from typing import Any
 logger = logging.getLogger(__name__)
 
 # The tiny CPU setting (also in configs/policy/dsvla_tiny_cpu.json; a test keeps the two equal).
-# Two departures from the paper's setting, both for learning within minutes of CPU training
-# (measured on the quickstart's demonstrations, L1 of the final round after 400 steps):
-# gradients cross the round boundary (tbptt_steps=16: 0.15 against 0.42 with the cut at 8, where
-# round 1 cannot shape the neuron states it inherits) and a wider surrogate (slope 5: 0.131 against
-# 0.169 at 600 steps). A third: it executes whole chunks (n_action_steps=8, starVLA's LIBERO
-# setting). The cumulative-mean readout restarts each round, so a chunk's first action rests on one
-# membrane sample and is its least accurate (L1 0.14 against 0.08-0.11 for positions 1-7 on these
-# demonstrations); re-planning every step executes only that one.
+# Three departures from the paper's setting. Two are for learning within minutes of CPU training
+# (measured on the quickstart's demonstrations, L1 of the final round): gradients cross the round
+# boundary (tbptt_steps=16: 0.15 against 0.42 with the cut at 8 after 400 steps, where round 1
+# cannot shape the neuron states it inherits) and a wider surrogate (slope 5: 0.131 against 0.169
+# at 600 steps). The third is for acting: it executes whole chunks (n_action_steps=8, starVLA's
+# LIBERO setting). The cumulative-mean readout restarts each round, so a chunk's first action rests
+# on one membrane sample and is its least accurate (L1 0.14 against 0.08-0.11 for positions 1-7 on
+# these demonstrations); re-planning every step executes only that one.
 TINY_CPU_POLICY: dict[str, Any] = {
     "type": "dsvla",
     "vlm_torch_dtype": "float32",
