@@ -9,7 +9,7 @@ from typing import Any
 import numpy as np
 import pytest
 
-from lerobot_dsvla.tools.expert import SUPPORTED_TASKS, ScriptedExpert, raw_env_of, supports
+from lerobot_dsvla.experts import SUPPORTED_TASKS, ScriptedExpert, raw_env_of, supports
 
 SETTLE_STEPS = 10  # LeRobot's LiberoEnv no-ops after each reset
 

@@ -11,7 +11,7 @@ import gymnasium as gym
 import numpy as np
 import pytest
 
-from lerobot_dsvla.benchmark import timing
+from lerobot_dsvla.envs import timing
 from lerobot_dsvla.envs.recording import EpisodeRecorderWrapper
 
 PER_STEP = (

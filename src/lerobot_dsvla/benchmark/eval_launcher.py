@@ -4,7 +4,7 @@
 itself (same parser, same loop, same outputs) with one addition: the policy that LeRobot builds
 gets its ``predict_action_chunk`` (and, for policies that do not route through it,
 ``select_action``) wrapped to report each forward's wall time to
-:mod:`lerobot_dsvla.benchmark.timing`, where the episode recorder picks it up. Nothing else of
+:mod:`lerobot_dsvla.envs.timing`, where the episode recorder picks it up. Nothing else of
 the loop changes, so any LeRobot policy is measured the same way.
 """
 
@@ -16,7 +16,7 @@ import threading
 import time
 from typing import Any
 
-from lerobot_dsvla.benchmark import timing
+from lerobot_dsvla.envs import timing
 
 _state = threading.local()
 

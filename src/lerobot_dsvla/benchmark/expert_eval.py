@@ -38,7 +38,7 @@ def evaluate_expert(env_cfg: Any, n_episodes: int, seed: int, output_dir: Path) 
     Returns:
         The eval info dict (``per_task``, ``per_group``, ``overall``), as lerobot-eval writes it.
     """
-    from lerobot_dsvla.tools.expert import ScriptedExpert, raw_observation
+    from lerobot_dsvla.experts import ScriptedExpert, raw_observation
 
     start = time.perf_counter()
     envs = env_cfg.create_envs(n_envs=1, use_async_envs=False)

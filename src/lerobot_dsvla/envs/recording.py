@@ -17,7 +17,7 @@ from typing import Any, SupportsFloat
 import gymnasium as gym
 import numpy as np
 
-from lerobot_dsvla.benchmark import timing
+from lerobot_dsvla.envs import timing
 
 RECORD_FORMAT_VERSION = 1
 """Version of the episode record format written by :class:`EpisodeRecorderWrapper`."""
@@ -67,7 +67,7 @@ class EpisodeRecorderWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
     - ``env_ms``: inside the inner ``env.step``;
     - ``gap_ms``: ``loop_ms - env_ms``, everything outside the simulator (valid for any policy);
     - ``inference_ms``: model forward time since the previous step, read from
-      :mod:`lerobot_dsvla.benchmark.timing` (or :meth:`note_inference_ms`); None without a forward.
+      :mod:`lerobot_dsvla.envs.timing` (or :meth:`note_inference_ms`); None without a forward.
 
     Records are buffered in memory and appended to ``output_path`` once per episode: when it
     terminates or is truncated, else at the next ``reset`` or at ``close``. Steps sent after the

@@ -1,7 +1,7 @@
 """``lerobot-dsvla-record``: record scripted-expert LIBERO episodes into a LeRobotDataset (v3).
 
 Episodes start from LIBERO's fixed initial states and are driven by
-:class:`~lerobot_dsvla.tools.expert.ScriptedExpert`. Observations go through LeRobot's own
+:class:`~lerobot_dsvla.experts.ScriptedExpert`. Observations go through LeRobot's own
 evaluation path (``LiberoEnv`` -> ``preprocess_observation`` -> ``LiberoProcessorStep``), so the
 recorded pixels (rotated 180 degrees) and the 8-d state are exactly what a policy sees in
 ``lerobot-eval``. The features match the public LIBERO LeRobot datasets:
@@ -200,7 +200,7 @@ def record_dataset(
     from tqdm.auto import tqdm
 
     from lerobot_dsvla.envs.configs import LiberoPerturbedEnvConfig
-    from lerobot_dsvla.tools.expert import ScriptedExpert, raw_observation
+    from lerobot_dsvla.experts import ScriptedExpert, raw_observation
 
     t0 = time.perf_counter()
     suite_obj = _get_suite(suite)
@@ -398,7 +398,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     if summary.n_saved == 0:
         print(
             "lerobot-dsvla-record: error: no expert episode succeeded, so no dataset was written. Check "
-            "that the expert supports these tasks (lerobot_dsvla.tools.expert.SUPPORTED_TASKS) and that "
+            "that the expert supports these tasks (lerobot_dsvla.experts.SUPPORTED_TASKS) and that "
             "--max-steps is long enough.",
             file=sys.stderr,
         )
