@@ -34,6 +34,7 @@ def tiny_config(backbone: Path, **overrides) -> DSVLAConfig:
         "device": "cpu",
         "push_to_hub": False,
         "image_size": 56,
+        "vlm_layers": [-1],  # The 2-layer backbone has no hidden_states[-6:-1].
         "query_dim": 32,
         "query_num_heads": 4,
         "gru_hidden_size": 16,

@@ -81,13 +81,18 @@ def test_gradients_reach_head_queries_and_vlm(policy):
     policy.zero_grad()
 
 
-def test_overwrite_state_update_matches_definition():
+def test_overwrite_state_update_matches_neurovla():
     states = torch.randn(2, 16, 8)
     actions = torch.randn(2, 8, 7)
     new = update_state_history(actions, states, "overwrite")
-    assert torch.equal(new[:, :8, :7], actions)
-    assert torch.equal(new[:, :8, 7], states[:, :8, 7])  # Gripper dim keeps its old value.
-    assert torch.equal(new[:, 8:], torch.zeros(2, 8, 8))
+    # NeuroVLA: predicted_states = zeros; predicted_states[:, :8, :7] = actions;
+    # predicted_states[:, :, 7] = states[:, :, 7] (all 16 rows).
+    expected = torch.zeros(2, 16, 8)
+    expected[:, :8, :7] = actions
+    expected[:, :, 7] = states[:, :, 7]
+    assert torch.equal(new, expected)
+    assert torch.equal(new[:, 8:, 7], states[:, 8:, 7])
+    assert torch.equal(new[:, 8:, :7], torch.zeros(2, 8, 7))
 
 
 def test_integrate_state_update_appends_integrated_states():
@@ -105,12 +110,12 @@ def test_select_action_pads_history_with_first_state_and_replans_every_step(poli
     policy.reset()
     first = policy.select_action(observation(batch, 0))
     assert first.shape == (1, 7)
-    history = torch.stack(list(policy._state_queue), dim=1)
+    history = torch.stack(list(policy._queues["observation.state"]), dim=1)
     assert history.shape == (1, 16, 8)
     assert torch.equal(history, batch["observation.state"][:, :1].expand(1, 16, 8))
     # n_action_steps=1: the next call re-plans from an updated history.
     policy.select_action(observation(batch, 1))
-    assert torch.equal(policy._state_queue[-1], batch["observation.state"][:, 1])
+    assert torch.equal(policy._queues["observation.state"][-1], batch["observation.state"][:, 1])
     # The first action equals the final-round chunk's first action on the padded history.
     padded = dict(observation(batch, 0), **{"observation.state": history})
     policy.reset()
@@ -128,9 +133,9 @@ def test_action_queue_executes_chunks(backbone):
     )
     actions = [policy.select_action(obs) for _ in range(4)]
     torch.testing.assert_close(torch.cat(actions), chunk[0, :4])
-    assert len(policy._action_queue) == 0
+    assert len(policy._queues["action"]) == 0
     policy.reset()
-    assert len(policy._state_queue) == 0
+    assert len(policy._queues["observation.state"]) == 0
 
 
 def test_save_load_round_trip_gives_identical_actions(policy, tmp_path):
@@ -241,7 +246,8 @@ def test_config_feature_validation(backbone):
         ({"head_type": "transformer"}, "head_type must be one of"),
         ({"state_update": "magic"}, "state_update must be one of"),
         ({"round_loss_weights": [1.0]}, "one weight per round"),
-        ({"n_action_steps": 9}, "n_action_steps must be between 1 and chunk_size=8"),
+        ({"n_action_steps": 9}, r"n_action_steps must be between 1 and 8 \(.*chunk_size=8\)"),
+        ({"round_targets": "overlap"}, "round_targets must be one of"),
         ({"image_size": 100}, "multiple of 28"),
     ],
 )
@@ -261,3 +267,114 @@ def test_unknown_vlm_offline_names_the_id_and_the_fix(tmp_path, monkeypatch):
 
 def test_remote_code_is_off_by_default():
     assert DSVLAConfig().trust_remote_code is False
+
+
+# ---- fidelity to the paper and NeuroVLA --------------------------------------------------------
+
+
+def test_default_layers_are_the_five_before_the_last():
+    assert DSVLAConfig().vlm_layers == [-6, -5, -4, -3, -2]
+
+
+def test_five_selected_layers_share_one_projection(tmp_path):
+    from lerobot_dsvla.tools.tiny_backbone import TinyBackboneSpec
+
+    deep = write_tiny_backbone(tmp_path / "deep", TinyBackboneSpec(text_layers=6))
+    torch.manual_seed(0)
+    policy = DSVLAPolicy(tiny_config(deep, vlm_layers=[-6, -5, -4, -3, -2]))
+    queries = policy.model.queries
+    assert len(queries.blocks) == 5
+    projections = [name for name, _ in queries.named_parameters() if "kv_proj" in name]
+    assert projections == ["kv_proj.weight", "kv_proj.bias"]
+    # Independent reference: the five blocks by hand, each on the same projection of its layer.
+    batch = random_batch()
+    hidden, mask = policy.model.vlm(
+        [batch["observation.images.image"], batch["observation.images.image2"]], batch["task"]
+    )
+    assert len(hidden) == 5
+    q = queries.queries.unsqueeze(0).expand(2, -1, -1)
+    for block, h in zip(queries.blocks, hidden, strict=True):
+        keys = h.float() @ queries.kv_proj.weight.T + queries.kv_proj.bias
+        q = block(q, keys, ~mask)
+    torch.testing.assert_close(queries(hidden, mask), q)
+
+
+def test_old_checkpoint_with_per_block_projections(policy, tmp_path):
+    state = policy.model.queries.state_dict()
+    old = {k: v for k, v in state.items() if not k.startswith("kv_proj.")}
+    old.update(
+        {f"blocks.0.kv_proj.{k.split('.')[-1]}": v for k, v in state.items() if k.startswith("kv_proj.")}
+    )
+    restored = type(policy.model.queries)(8, 32, 64, 1, 4, 4)
+    restored.load_state_dict(old)  # One block: its projection is the shared one.
+    torch.testing.assert_close(restored.kv_proj.weight, policy.model.queries.kv_proj.weight)
+    two = type(policy.model.queries)(8, 32, 64, 2, 4, 4)
+    two_old = {k: v for k, v in two.state_dict().items() if not k.startswith("kv_proj.")}
+    for block in (0, 1):
+        two_old[f"blocks.{block}.kv_proj.weight"] = torch.zeros(32, 64)
+        two_old[f"blocks.{block}.kv_proj.bias"] = torch.zeros(32)
+    with pytest.raises(RuntimeError, match="separate key/value projection in each of its 2"):
+        two.load_state_dict(two_old)
+
+
+def test_consecutive_round_targets_train_on_16_labels_and_serve_16_actions(backbone):
+    torch.manual_seed(0)
+    config = tiny_config(backbone, round_targets="consecutive", n_action_steps=16)
+    assert config.action_delta_indices == list(range(16))
+    policy = DSVLAPolicy(config)
+    batch = random_batch(chunk=16)
+    loss, info = policy.forward(batch)
+    chunks, _ = policy.model(policy._encode(batch), policy._state_history(batch))
+    expected = [(chunks[r] - batch["action"][:, 8 * r : 8 * r + 8]).abs().mean() for r in (0, 1)]
+    assert info["l1_round0"] == pytest.approx(expected[0].item(), rel=1e-5)
+    assert info["l1_round1"] == pytest.approx(expected[1].item(), rel=1e-5)
+    assert loss.item() == pytest.approx(sum(e.item() for e in expected), rel=1e-5)
+    with pytest.raises(ValueError, match="Expected action labels of 16 steps"):
+        policy.forward(random_batch(chunk=8))
+
+    policy.reset()
+    obs = observation(batch, 0)
+    history = dict(obs, **{"observation.state": batch["observation.state"][:, :1].expand(2, 16, 8)})
+    served = torch.stack([policy.select_action(obs) for _ in range(16)], dim=1)
+    predicted = policy.predict_action_chunk(history)
+    assert predicted.shape == (2, 16, 7)
+    torch.testing.assert_close(served, predicted)
+    with pytest.raises(ValueError, match="n_action_steps must be between 1 and 8"):
+        tiny_config(backbone, n_action_steps=16)
+
+
+def test_per_sample_loss_for_sample_weighting(policy):
+    batch = random_batch(batch_size=3)
+    batch["action_is_pad"][1, 5:] = True
+    per_sample, _ = policy.forward(batch, reduction="none")
+    assert per_sample.shape == (3,)
+    for i in range(3):
+        single = {k: (v[i : i + 1] if torch.is_tensor(v) else v[i : i + 1]) for k, v in batch.items()}
+        alone, _ = policy.forward(single)
+        assert per_sample[i].item() == pytest.approx(alone.item(), rel=1e-4)
+    with pytest.raises(ValueError, match="reduction must be"):
+        policy.forward(batch, reduction="sum")
+
+
+def test_temporal_ensembling_blends_overlapping_predictions(backbone):
+    torch.manual_seed(0)
+    coeff = 0.5
+    policy = DSVLAPolicy(tiny_config(backbone, temporal_ensemble_coeff=coeff))
+    batch = random_batch(batch_size=1)
+    policy.reset()
+    served, chunks = [], []
+    for step in range(3):
+        obs = observation(batch, step)
+        states = [batch["observation.state"][:, 0]] * (16 - step) + [
+            batch["observation.state"][:, s] for s in range(1, step + 1)
+        ]
+        chunks.append(policy.predict_action_chunk(dict(obs, **{"observation.state": torch.stack(states, 1)})))
+        served.append(policy.select_action(obs))
+    # Step 2 is predicted by chunk 0 (position 2), chunk 1 (position 1) and chunk 2 (position 0);
+    # weight exp(-coeff * i) with i = 0 the oldest prediction.
+    weights = torch.exp(-coeff * torch.arange(3.0))
+    candidates = torch.stack([chunks[0][:, 2], chunks[1][:, 1], chunks[2][:, 0]])
+    expected = (weights.view(3, 1, 1) * candidates).sum(0) / weights.sum()
+    torch.testing.assert_close(served[2], expected)
+    with pytest.raises(ValueError, match="temporal_ensemble_coeff needs n_action_steps=1"):
+        tiny_config(backbone, temporal_ensemble_coeff=0.01, n_action_steps=8)

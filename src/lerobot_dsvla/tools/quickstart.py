@@ -44,6 +44,7 @@ logger = logging.getLogger(__name__)
 # these demonstrations); re-planning every step executes only that one.
 TINY_CPU_POLICY: dict[str, Any] = {
     "type": "dsvla",
+    "vlm_layers": [-1],
     "vlm_torch_dtype": "float32",
     "device": "cpu",
     "image_size": 56,

@@ -16,6 +16,10 @@ from lerobot.utils.constants import ACTION, OBS_IMAGES, OBS_STATE
 
 HEAD_TYPES = ("dendritic", "lif", "mlp")
 STATE_UPDATES = ("overwrite", "integrate")
+ROUND_TARGETS = ("same", "consecutive")
+# The five hidden states before the last one, one cross-attention block each (NeuroVLA's public
+# configuration: qformer_start_layer=-6, qformer_end_layer=-1).
+DEFAULT_VLM_LAYERS = (-6, -5, -4, -3, -2)
 DEFAULT_VLM = "Qwen/Qwen2.5-VL-3B-Instruct"
 LIBERO_CAMERAS = (f"{OBS_IMAGES}.image", f"{OBS_IMAGES}.image2")
 
@@ -35,11 +39,17 @@ class DSVLAConfig(PreTrainedConfig):
         chunk_size: Actions predicted per round; also the number of action queries and of the
             head's internal steps per round.
         n_action_steps: Actions executed from each predicted chunk before re-planning. The default 1
-            re-plans every control step, which closed-loop recovery relies on.
+            re-plans every control step, which closed-loop recovery relies on. At most
+            ``chunk_size`` (``chunk_size * n_rounds`` with ``round_targets="consecutive"``).
+        temporal_ensemble_coeff: If set, predict every control step and execute the exponentially
+            weighted mean of every prediction made for the current step, with weights
+            ``exp(-coeff * i)``, ``i = 0`` the oldest (LeRobot's ACT temporal ensembling; ACT uses
+            0.01). Needs ``n_action_steps=1``. Off (None) by default, as in the paper.
         state_history: Number of past states (current one included) fed to the GRU.
         vlm_model_name: Hugging Face id or local folder of an image-text-to-text model.
         vlm_layers: Indices into the VLM's hidden states (``-1`` = last); one cross-attention block
-            per selected layer, applied in the given order.
+            per selected layer, applied in the given order, all sharing one key/value projection
+            ``W_p``. The default is the five states before the last, ``hidden_states[-6:-1]``.
         vlm_revision: Optional Hub revision of the VLM.
         vlm_torch_dtype: dtype the VLM weights are loaded in ("auto", "float32", "bfloat16", ...).
         trust_remote_code: Let ``transformers`` run code shipped with the VLM. Off unless you opt in.
@@ -68,6 +78,11 @@ class DSVLAConfig(PreTrainedConfig):
         integrate_gain: Gain of the ``integrate`` update (normalised state units per normalised
             action unit).
         round_loss_weights: Weight of each round's L1 loss.
+        round_targets: ``"same"`` (the paper's reading): every round regresses the same
+            ``chunk_size`` actions and the policy outputs the last round's chunk.
+            ``"consecutive"`` (NeuroVLA's public code): round ``r`` regresses actions
+            ``r * chunk_size .. (r + 1) * chunk_size - 1`` of a ``chunk_size * n_rounds`` label, and
+            the policy outputs all rounds' chunks back to back.
         binarize_gripper: Snap the de-normalised gripper command to -1 / +1 (LIBERO's convention).
         gripper_dim: Index of the gripper command in the action.
         record_dynamics_dir: If set, rollouts write the head's per-step firing rates, gate values and
@@ -80,6 +95,7 @@ class DSVLAConfig(PreTrainedConfig):
     n_obs_steps: int = 1
     chunk_size: int = 8
     n_action_steps: int = 1
+    temporal_ensemble_coeff: float | None = None
     state_history: int = 16
 
     normalization_mapping: dict[str, NormalizationMode] = field(
@@ -92,7 +108,7 @@ class DSVLAConfig(PreTrainedConfig):
 
     # Vision-language backbone.
     vlm_model_name: str = DEFAULT_VLM
-    vlm_layers: list[int] = field(default_factory=lambda: [-1])
+    vlm_layers: list[int] = field(default_factory=lambda: list(DEFAULT_VLM_LAYERS))
     vlm_revision: str | None = None
     vlm_torch_dtype: str = "auto"
     trust_remote_code: bool = False
@@ -126,6 +142,7 @@ class DSVLAConfig(PreTrainedConfig):
     state_update: str = "overwrite"
     integrate_gain: float = 1.0
     round_loss_weights: list[float] = field(default_factory=lambda: [1.0, 1.0])
+    round_targets: str = "same"
 
     # Action post-processing.
     binarize_gripper: bool = True
@@ -154,9 +171,21 @@ class DSVLAConfig(PreTrainedConfig):
             )
         if self.chunk_size < 1:
             raise ValueError(f"chunk_size must be >= 1, got {self.chunk_size}.")
-        if not 1 <= self.n_action_steps <= self.chunk_size:
+        if self.n_rounds < 1:
+            raise ValueError(f"n_rounds must be >= 1, got {self.n_rounds}.")
+        if self.round_targets not in ROUND_TARGETS:
+            raise ValueError(f"round_targets must be one of {ROUND_TARGETS}, got {self.round_targets!r}.")
+        if not 1 <= self.n_action_steps <= self.output_horizon:
             raise ValueError(
-                f"n_action_steps must be between 1 and chunk_size={self.chunk_size}, got {self.n_action_steps}."
+                f"n_action_steps must be between 1 and {self.output_horizon} (the actions one prediction "
+                f"outputs: chunk_size={self.chunk_size}"
+                + (f" x n_rounds={self.n_rounds}" if self.round_targets == "consecutive" else "")
+                + f"), got {self.n_action_steps}."
+            )
+        if self.temporal_ensemble_coeff is not None and self.n_action_steps != 1:
+            raise ValueError(
+                "temporal_ensemble_coeff needs n_action_steps=1 (it predicts every step and blends the "
+                f"overlapping predictions); got n_action_steps={self.n_action_steps}."
             )
         if self.state_history < 1:
             raise ValueError(f"state_history must be >= 1, got {self.state_history}.")
@@ -164,8 +193,6 @@ class DSVLAConfig(PreTrainedConfig):
             raise ValueError(f"head_type must be one of {HEAD_TYPES}, got {self.head_type!r}.")
         if self.state_update not in STATE_UPDATES:
             raise ValueError(f"state_update must be one of {STATE_UPDATES}, got {self.state_update!r}.")
-        if self.n_rounds < 1:
-            raise ValueError(f"n_rounds must be >= 1, got {self.n_rounds}.")
         if len(self.round_loss_weights) != self.n_rounds:
             raise ValueError(
                 f"round_loss_weights needs one weight per round: n_rounds={self.n_rounds} but "
@@ -213,7 +240,12 @@ class DSVLAConfig(PreTrainedConfig):
 
     @property
     def action_delta_indices(self) -> list[int]:
-        return list(range(self.chunk_size))
+        return list(range(self.output_horizon))
+
+    @property
+    def output_horizon(self) -> int:
+        """Actions one prediction outputs (and the training label's length)."""
+        return self.chunk_size * self.n_rounds if self.round_targets == "consecutive" else self.chunk_size
 
     @property
     def reward_delta_indices(self) -> None:

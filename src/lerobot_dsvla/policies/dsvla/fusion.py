@@ -1,7 +1,7 @@
 """Action queries and state conditioning: the parts between the VLM and the action head.
 
 - :class:`ActionQueryExtractor`: learned queries read the VLM's hidden states through one
-  pre-norm cross-attention block per selected layer.
+  pre-norm cross-attention block per selected layer, all blocks sharing one key/value projection.
 - :class:`StateHistoryEncoder`: a unidirectional GRU over the state history; its last hidden
   state summarises it.
 - :class:`GatedFiLM`: the state gates the pooled query feature, and the pair predicts a FiLM
@@ -15,18 +15,16 @@ from torch import Tensor, nn
 
 
 class CrossAttentionBlock(nn.Module):
-    """``Q' = Q + MHA(LN(Q), K, K)``, then ``Q = Q' + MLP(LN(Q'))``, with ``K = H W_p + b_p``."""
+    """``Q' = Q + MHA(LN(Q), K, K)``, then ``Q = Q' + MLP(LN(Q'))``, on already projected keys ``K``."""
 
-    def __init__(self, dim: int, kv_dim: int, num_heads: int, mlp_ratio: int) -> None:
+    def __init__(self, dim: int, num_heads: int, mlp_ratio: int) -> None:
         super().__init__()
-        self.kv_proj = nn.Linear(kv_dim, dim)
         self.norm_q = nn.LayerNorm(dim)
         self.attn = nn.MultiheadAttention(dim, num_heads, batch_first=True)
         self.norm_mlp = nn.LayerNorm(dim)
         self.mlp = nn.Sequential(nn.Linear(dim, dim * mlp_ratio), nn.GELU(), nn.Linear(dim * mlp_ratio, dim))
 
-    def forward(self, queries: Tensor, hidden: Tensor, key_padding_mask: Tensor | None) -> Tensor:
-        keys = self.kv_proj(hidden)
+    def forward(self, queries: Tensor, keys: Tensor, key_padding_mask: Tensor | None) -> Tensor:
         attended, _ = self.attn(self.norm_q(queries), keys, keys, key_padding_mask=key_padding_mask)
         queries = queries + attended
         return queries + self.mlp(self.norm_mlp(queries))
@@ -34,6 +32,9 @@ class CrossAttentionBlock(nn.Module):
 
 class ActionQueryExtractor(nn.Module):
     """Learned action queries that extract action-relevant features from VLM hidden states.
+
+    Block ``l`` attends to ``K_l = H_l W_p + b_p``, the ``l``-th selected hidden state through one
+    projection shared by all blocks (the method's single ``W_p``).
 
     Args:
         num_queries: Number of queries (one per action of a chunk).
@@ -49,9 +50,24 @@ class ActionQueryExtractor(nn.Module):
     ) -> None:
         super().__init__()
         self.queries = nn.Parameter(torch.randn(num_queries, dim) * 0.02)
-        self.blocks = nn.ModuleList(
-            CrossAttentionBlock(dim, kv_dim, num_heads, mlp_ratio) for _ in range(num_layers)
-        )
+        self.kv_proj = nn.Linear(kv_dim, dim)
+        self.blocks = nn.ModuleList(CrossAttentionBlock(dim, num_heads, mlp_ratio) for _ in range(num_layers))
+
+    def _load_from_state_dict(self, state_dict: dict[str, Tensor], prefix: str, *args: object) -> None:
+        # Checkpoints written before the projection was shared hold one per block. With a single
+        # block it is the shared one; with several, they cannot be merged without changing the model.
+        old = [k for k in state_dict if k.startswith(f"{prefix}blocks.") and ".kv_proj." in k]
+        if old:
+            per_block = {k.split(".kv_proj.")[0] for k in old}
+            if len(per_block) > 1:
+                raise RuntimeError(
+                    f"This checkpoint has a separate key/value projection in each of its {len(per_block)} "
+                    "query blocks (saved by lerobot-dsvla before 0.2); the model now shares one projection "
+                    "W_p across blocks, as the method defines. Retrain, or load it with lerobot-dsvla 0.1."
+                )
+            for key in old:
+                state_dict[f"{prefix}kv_proj.{key.split('.kv_proj.')[1]}"] = state_dict.pop(key)
+        super()._load_from_state_dict(state_dict, prefix, *args)
 
     def forward(self, hidden_states: list[Tensor], attention_mask: Tensor) -> Tensor:
         """Args:
@@ -67,7 +83,7 @@ class ActionQueryExtractor(nn.Module):
         queries = self.queries.unsqueeze(0).expand(batch, -1, -1)
         padding = ~attention_mask
         for block, hidden in zip(self.blocks, hidden_states, strict=True):
-            queries = block(queries, hidden.to(queries.dtype), padding)
+            queries = block(queries, self.kv_proj(hidden.to(queries.dtype)), padding)
         return queries
 
 

@@ -3,7 +3,9 @@
 One prediction runs ``n_rounds`` rounds. Round ``r`` encodes the state history ``S_r`` with a GRU,
 modulates the action queries with it, and lets the head run one internal step per query, giving an
 action chunk ``A_r``. ``S_{r+1} = U(A_r, S_r)`` feeds the next round; the head's neuron states carry
-over (no reset) with gradients cut at the round boundary. The last round's chunk is the output.
+over (no reset) with gradients cut at the round boundary. With ``round_targets="same"`` every
+round regresses the same chunk and the last round's is the output; with ``"consecutive"`` round
+``r`` regresses the ``r``-th chunk of a longer label and the output is all chunks in order.
 
 Use through LeRobot's CLIs (``lerobot-train --policy.type=dsvla``,
 ``lerobot-eval --policy.path=...``) or directly::
@@ -12,8 +14,6 @@ Use through LeRobot's CLIs (``lerobot-train --policy.type=dsvla``,
     action = policy.select_action(batch)  # batch after the saved preprocessor
 """
 
-from __future__ import annotations
-
 import os
 from collections import deque
 from pathlib import Path
@@ -21,11 +21,13 @@ from typing import Any
 
 import torch
 from lerobot.configs import PreTrainedConfig
+from lerobot.policies.act.modeling_act import ACTTemporalEnsembler
 from lerobot.policies.pretrained import PreTrainedPolicy
+from lerobot.policies.utils import populate_queues
 from lerobot.utils.constants import ACTION, OBS_STATE
 from torch import Tensor, nn
 
-from lerobot_dsvla.policies.dsvla.action_heads import HeadState, build_action_head
+from lerobot_dsvla.policies.dsvla.action_heads import HeadState, build_action_head_from_config
 from lerobot_dsvla.policies.dsvla.configuration_dsvla import DSVLAConfig
 from lerobot_dsvla.policies.dsvla.dynamics_recorder import DynamicsRecorder
 from lerobot_dsvla.policies.dsvla.fusion import ActionQueryExtractor, GatedFiLM, StateHistoryEncoder
@@ -41,8 +43,9 @@ def update_state_history(actions: Tensor, states: Tensor, mode: str, gain: float
     Args:
         actions: The round's chunk ``[B, T, A]`` (normalised).
         states: The round's state history ``[B, H, S]`` (normalised), oldest first.
-        mode: ``"overwrite"``: a zero history whose first ``min(T, H)`` rows hold the actions in
-            dims ``0..A-1`` and keep the old values of the remaining dims (LIBERO: the gripper).
+        mode: ``"overwrite"`` (NeuroVLA's public code): a zero history whose first ``min(T, H)`` rows
+            hold the actions in dims ``0..A-1``; the dims past the action's (LIBERO: the second
+            gripper finger, dim 7) keep their old values in every row.
             ``"integrate"``: the history shifted by ``T`` with predicted rows appended, each the last
             state plus ``gain`` times the running sum of the non-gripper action dims.
         gain: Scale of the ``integrate`` update.
@@ -57,7 +60,7 @@ def update_state_history(actions: Tensor, states: Tensor, mode: str, gain: float
         dims = min(action_dim, state_dim)
         new = torch.zeros_like(states)
         new[:, :rows, :dims] = actions[:, :rows, :dims].to(states.dtype)
-        new[:, :rows, dims:] = states[:, :rows, dims:]
+        new[:, :, dims:] = states[:, :, dims:]
         return new
     if mode == "integrate":
         dims = min(action_dim - 1, state_dim)
@@ -87,17 +90,7 @@ class DSVLAModel(nn.Module):
             config.state_dim, config.gru_hidden_size, config.gru_num_layers
         )
         self.film = GatedFiLM(config.query_dim, config.gru_hidden_size, config.film_proj_dim)
-        self.action_head = build_action_head(
-            head_type=config.head_type,
-            in_features=config.query_dim,
-            hidden_size=config.head_hidden_size,
-            num_layers=config.head_num_layers,
-            action_dim=config.action_dim,
-            use_inhibitory_gate=config.use_inhibitory_gate,
-            surrogate_slope=config.surrogate_slope,
-            tbptt_steps=config.tbptt_steps,
-            mask_seed=config.mask_seed,
-        )
+        self.action_head = build_action_head_from_config(config)
 
     def encode(self, images: list[Tensor], instructions: list[str]) -> Tensor:
         """Action-query features ``Z`` ``[B, chunk_size, query_dim]`` from cameras and instruction."""
@@ -195,7 +188,7 @@ class DSVLAPolicy(PreTrainedPolicy):
         local_files_only: bool = False,
         token: str | bool | None = None,
         **kwargs: Any,
-    ) -> DSVLAPolicy:
+    ) -> "DSVLAPolicy":
         """Load a checkpoint (local folder or Hub id), rebuilding the VLM from the files bundled with
         it so that only the checkpoint itself needs to be reachable."""
         _check_checkpoint_location(pretrained_name_or_path)
@@ -257,8 +250,23 @@ class DSVLAPolicy(PreTrainedPolicy):
             groups.append({"params": vlm_params, "lr": self.config.optimizer_lr_vlm})
         return groups
 
-    def forward(self, batch: dict[str, Any]) -> tuple[Tensor, dict[str, float]]:
-        """L1 loss of every round's chunk against the ground-truth chunk (padding masked)."""
+    def forward(self, batch: dict[str, Any], reduction: str = "mean") -> tuple[Tensor, dict[str, float]]:
+        """L1 loss of every round's chunk against its target chunk (padding masked).
+
+        With ``round_targets="same"`` every round's target is the whole ``chunk_size`` label; with
+        ``"consecutive"`` round ``r`` is scored on label steps ``r * chunk_size`` onwards.
+
+        Args:
+            batch: A training batch after the preprocessor.
+            reduction: ``"mean"``: one scalar, the mean over every valid step of the batch.
+                ``"none"``: one loss per sample ``[B]`` (each the mean over its own valid steps), as
+                ``lerobot-train``'s sample-weighting path asks for.
+
+        Returns:
+            The loss and the per-round L1 values (batch means) for logging.
+        """
+        if reduction not in ("mean", "none"):
+            raise ValueError(f"reduction must be 'mean' or 'none', got {reduction!r}.")
         if ACTION not in batch:
             raise KeyError(f"Training batch has no {ACTION!r} key; got {sorted(batch)}.")
         target = batch[ACTION]
@@ -268,71 +276,103 @@ class DSVLAPolicy(PreTrainedPolicy):
             raise ValueError(
                 f"Actions have {target.shape[-1]} dims but the policy was built for {self.config.action_dim}."
             )
-        if target.shape[1] != self.config.chunk_size:
+        horizon = self.config.output_horizon
+        if target.shape[1] != horizon:
             raise ValueError(
-                f"Expected action chunks of {self.config.chunk_size} steps, got {target.shape[1]}: the dataset "
-                "must load `action_delta_indices` (LeRobot does this from the config)."
+                f"Expected action labels of {horizon} steps (round_targets={self.config.round_targets!r}), "
+                f"got {target.shape[1]}: the dataset must load `action_delta_indices` (LeRobot does this "
+                "from the config)."
             )
         chunks, _ = self.model(self._encode(batch), self._state_history(batch))
         valid = torch.ones(target.shape[:2], dtype=target.dtype, device=target.device)
         if ACTION_PAD_KEY in batch:
             valid = (~batch[ACTION_PAD_KEY].bool()).to(target.dtype)
-        denom = valid.sum().clamp_min(1.0) * target.shape[-1]
-        loss = target.new_zeros(())
+        size = self.config.chunk_size
+        consecutive = self.config.round_targets == "consecutive"
+        loss = target.new_zeros(()) if reduction == "mean" else target.new_zeros(target.shape[0])
         info: dict[str, float] = {}
         for round_index, (weight, chunk) in enumerate(
             zip(self.config.round_loss_weights, chunks, strict=True)
         ):
-            round_loss = ((chunk - target).abs() * valid.unsqueeze(-1)).sum() / denom
+            steps = slice(round_index * size, (round_index + 1) * size) if consecutive else slice(0, size)
+            round_target, round_valid = target[:, steps], valid[:, steps]
+            errors = ((chunk - round_target).abs() * round_valid.unsqueeze(-1)).sum(dim=(1, 2))
+            counts = round_valid.sum(dim=1) * target.shape[-1]
+            round_loss = errors.sum() / counts.sum().clamp_min(1.0)
             info[f"l1_round{round_index}"] = round_loss.item()
-            loss = loss + weight * round_loss
+            if reduction == "mean":
+                loss = loss + weight * round_loss
+            else:
+                loss = loss + weight * errors / counts.clamp_min(1.0)
         return loss, info
 
     # ---- inference --------------------------------------------------------------------------
 
     def reset(self) -> None:
         """Clear the state history and the action queue (call at every episode start)."""
-        self._state_queue: deque[Tensor] = deque(maxlen=self.config.state_history)
-        self._action_queue: deque[Tensor] = deque(maxlen=self.config.n_action_steps)
+        self._queues: dict[str, deque[Tensor]] = {
+            OBS_STATE: deque(maxlen=self.config.state_history),
+            ACTION: deque(maxlen=self.config.n_action_steps),
+        }
+        self._ensembler = (
+            ACTTemporalEnsembler(self.config.temporal_ensemble_coeff, self.config.output_horizon)
+            if self.config.temporal_ensemble_coeff is not None
+            else None
+        )
         self._episode_step = 0
         if getattr(self, "dynamics_recorder", None) is not None:
             self.dynamics_recorder.start_episode()
 
     @torch.no_grad()
     def predict_action_chunk(self, batch: dict[str, Any]) -> Tensor:
-        """Predict the final round's chunk ``[B, chunk_size, action_dim]`` (normalised)."""
+        """Predict the output actions ``[B, output_horizon, action_dim]`` (normalised).
+
+        The final round's chunk, or with ``round_targets="consecutive"`` all rounds' chunks in order.
+        """
         self.eval()
         chunks, dynamics = self.model(
             self._encode(batch), self._state_history(batch), record_dynamics=self.record_dynamics
         )
         if self.record_dynamics:
             self.last_dynamics = dynamics
+        if self.config.round_targets == "consecutive":
+            return torch.cat(chunks, dim=1)
         return chunks[-1]
 
     @torch.no_grad()
     def select_action(self, batch: dict[str, Any]) -> Tensor:
-        """Next action ``[B, action_dim]`` (normalised), re-planning every ``n_action_steps`` steps.
+        """Next action ``[B, action_dim]`` (normalised).
 
-        The state history is kept here: each call appends the current state, and an episode's first
-        call fills the history with copies of its first state.
+        The state history is kept here (LeRobot's ``populate_queues``): each call appends the current
+        state, and an episode's first call fills the history with copies of its first state. Without
+        temporal ensembling the policy re-plans every ``n_action_steps`` steps; with it, it predicts
+        every step and executes the exponentially weighted mean of all predictions made for this
+        step (ACT's temporal ensembling, oldest prediction weighted most for a positive coefficient).
         """
         self.eval()
-        state = batch[OBS_STATE]
+        state = batch.get(OBS_STATE)
+        if state is None:
+            raise KeyError(_missing_state_message(batch))
         if state.ndim == 3:  # Already a history (e.g. replayed from a dataset): keep the last state.
             state = state[:, -1]
-        if not self._state_queue:
-            self._state_queue.extend(state for _ in range(self.config.state_history))
+        populate_queues(self._queues, {OBS_STATE: state})
+        if self._ensembler is not None:
+            action = self._ensembler.update(self._predict_from_history(batch))
         else:
-            self._state_queue.append(state)
-        if not self._action_queue:
-            history = dict(batch)
-            history[OBS_STATE] = torch.stack(list(self._state_queue), dim=1)
-            chunk = self.predict_action_chunk(history)
-            self._action_queue.extend(chunk[:, : self.config.n_action_steps].transpose(0, 1))
-            if self.dynamics_recorder is not None:
-                self.dynamics_recorder.add(self._episode_step, self.last_dynamics[-1])
+            if not self._queues[ACTION]:
+                chunk = self._predict_from_history(batch)
+                self._queues[ACTION].extend(chunk[:, : self.config.n_action_steps].transpose(0, 1))
+            action = self._queues[ACTION].popleft()
         self._episode_step += 1
-        return self._action_queue.popleft()
+        return action
+
+    def _predict_from_history(self, batch: dict[str, Any]) -> Tensor:
+        history = dict(batch)
+        history[OBS_STATE] = torch.stack(list(self._queues[OBS_STATE]), dim=1)
+        chunk = self.predict_action_chunk(history)
+        if self.dynamics_recorder is not None:
+            self.dynamics_recorder.add(self._episode_step, self.last_dynamics[-1])
+        return chunk
 
     # ---- inputs -----------------------------------------------------------------------------
 
@@ -360,7 +400,7 @@ class DSVLAPolicy(PreTrainedPolicy):
 
     def _state_history(self, batch: dict[str, Any]) -> Tensor:
         if OBS_STATE not in batch:
-            raise KeyError(f"The batch has no {OBS_STATE!r}; got {sorted(batch)}.")
+            raise KeyError(_missing_state_message(batch))
         states = batch[OBS_STATE]
         if states.shape[-1] != self.config.state_dim:
             raise ValueError(
@@ -374,6 +414,14 @@ class DSVLAPolicy(PreTrainedPolicy):
             pad = states[:, :1].expand(-1, history - states.shape[1], -1)
             states = torch.cat([pad, states], dim=1)
         return states[:, -history:].float()
+
+
+def _missing_state_message(batch: dict[str, Any]) -> str:
+    return (
+        f"The batch has no {OBS_STATE!r} (it has {sorted(batch)}). DS-VLA reads the robot state: a "
+        "LeRobot dataset or env must provide it under that key (LeRobot's LIBERO env processor builds it "
+        "from the end-effector pose and gripper); map a differently named state with --rename_map."
+    )
 
 
 def _check_checkpoint_location(pretrained_name_or_path: str | Path) -> None:
