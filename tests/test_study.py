@@ -49,7 +49,9 @@ def test_study_shrunken_form(tmp_path: Path, libero_assets: Path):
     ]  # fmt: skip
     assert main(args) == 0
     for run in ("gated-s1000", "mlp-s1000"):
-        config = json.loads((out / "train" / run / "checkpoints/last/pretrained_model/config.json").read_text())
+        config = json.loads(
+            (out / "train" / run / "checkpoints/last/pretrained_model/config.json").read_text()
+        )
         assert config["head_type"] == ("mlp" if run.startswith("mlp") else "dendritic")
     summary = json.loads((out / "report" / "summary.json").read_text())
     assert {"gated-s1000", "mlp-s1000"} <= set(summary)
