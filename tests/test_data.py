@@ -1,6 +1,11 @@
-"""The dataset-loading hooks give LeRobot's own results, only with fewer frames decoded."""
+"""LeRobot's dataset loading with the plugin: DS-VLA decodes fewer frames, other policies get LeRobot's own
+items, and a missing FFmpeg costs one line, not a traceback wall."""
 
 from __future__ import annotations
+
+import logging
+import subprocess
+import sys
 
 import pytest
 import torch
@@ -9,7 +14,7 @@ from lerobot.datasets.dataset_reader import DatasetReader
 from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
 import lerobot_dsvla  # noqa: F401 - installs the hooks
-from lerobot_dsvla.data import _ORIGINAL_ATTR
+from lerobot_dsvla.data import _ORIGINAL_ATTR, reads_per_key_history, torchcodec_notice
 from tests.helpers import tiny_config, write_libero_like_dataset
 
 
@@ -23,6 +28,9 @@ def test_hooks_are_installed_once():
     assert getattr(DatasetReader._query_hf_dataset, _ORIGINAL_ATTR, None) is not None
     lerobot_dsvla.data.install_per_key_delta_timestamps()
     lerobot_dsvla.data.install_column_queries()
+    lerobot_dsvla.data.install_video_backend_notice()
+    notices = logging.getLogger("lerobot.utils.import_utils").filters
+    assert sum(isinstance(f, lerobot_dsvla.data.TorchcodecFallbackFilter) for f in notices) == 1
     assert not hasattr(getattr(factory.resolve_delta_timestamps, _ORIGINAL_ATTR), _ORIGINAL_ATTR)
 
 
@@ -37,15 +45,6 @@ def test_dsvla_loads_history_for_state_only(dataset_root, tmp_path):
     # LeRobot's own resolution would give every camera the 16-step history.
     original = getattr(factory.resolve_delta_timestamps, _ORIGINAL_ATTR)(config, meta)
     assert len(original["observation.images.image"]) == 16
-
-
-def test_other_policies_resolve_as_lerobot_does(dataset_root):
-    from lerobot.policies.act.configuration_act import ACTConfig
-
-    meta = LeRobotDataset("local/libero_like", root=dataset_root).meta
-    config = ACTConfig(chunk_size=5, n_action_steps=5)
-    original = getattr(factory.resolve_delta_timestamps, _ORIGINAL_ATTR)
-    assert factory.resolve_delta_timestamps(config, meta) == original(config, meta)
 
 
 def test_column_queries_return_lerobot_results(dataset_root):
@@ -73,3 +72,138 @@ def test_column_queries_return_lerobot_results(dataset_root):
     first = dataset[0]
     assert torch.equal(first["observation.state"][0], first["observation.state"][-1])
     assert first["observation.state_is_pad"][:-1].all()
+
+
+def test_column_queries_only_for_readers_with_per_key_history(dataset_root, tmp_path):
+    from lerobot.policies.act.configuration_act import ACTConfig
+
+    meta = LeRobotDataset("local/libero_like", root=dataset_root).meta
+    config = tiny_config(tmp_path)
+    lerobots_own = getattr(factory.resolve_delta_timestamps, _ORIGINAL_ATTR)
+
+    def reader(delta):
+        return LeRobotDataset("local/libero_like", root=dataset_root, delta_timestamps=delta).reader
+
+    assert reads_per_key_history(reader(factory.resolve_delta_timestamps(config, meta)))
+    # LeRobot's layouts: one list for every observation key (DS-VLA without the plugin), or none (ACT).
+    assert not reads_per_key_history(reader(lerobots_own(config, meta)))
+    assert not reads_per_key_history(reader(factory.resolve_delta_timestamps(ACTConfig(), meta)))
+    assert not reads_per_key_history(reader(None))
+
+
+def _items(dataset_root, config) -> tuple[dict, list[dict]]:
+    meta = LeRobotDataset("local/libero_like", root=dataset_root).meta
+    delta = factory.resolve_delta_timestamps(config, meta)
+    dataset = LeRobotDataset("local/libero_like", root=dataset_root, delta_timestamps=delta)
+    return delta, [dataset[i] for i in (0, 7, 19, 20, 39)]
+
+
+@pytest.mark.parametrize("policy", ["act", "diffusion"])
+def test_other_policies_items_are_identical_without_the_plugins_hooks(dataset_root, policy, monkeypatch):
+    from lerobot.policies.act.configuration_act import ACTConfig
+    from lerobot.policies.diffusion.configuration_diffusion import DiffusionConfig
+
+    config = ACTConfig() if policy == "act" else DiffusionConfig()
+    delta, items = _items(dataset_root, config)
+    # LeRobot as it is without the plugin: both hooks replaced by LeRobot's own functions.
+    monkeypatch.setattr(
+        factory, "resolve_delta_timestamps", getattr(factory.resolve_delta_timestamps, _ORIGINAL_ATTR)
+    )
+    monkeypatch.setattr(
+        DatasetReader, "_query_hf_dataset", getattr(DatasetReader._query_hf_dataset, _ORIGINAL_ATTR)
+    )
+    reference_delta, references = _items(dataset_root, config)
+    assert delta == reference_delta
+    for reference, item in zip(references, items, strict=True):
+        assert item.keys() == reference.keys()
+        for key, value in reference.items():
+            if isinstance(value, torch.Tensor):
+                assert torch.equal(item[key], value), key
+            else:
+                assert item[key] == value, key
+    if policy == "diffusion":  # its two-frame history goes through the reader's query on every key
+        assert items[1]["observation.state"].shape == (2, 8)
+        assert items[1]["observation.images.image"].shape == (2, 3, 64, 64)
+    else:
+        assert items[1]["action"].shape == (100, 7)
+
+
+def test_torchcodec_notice_names_the_missing_libraries_and_the_fix():
+    text = (
+        "FFmpeg version 7:\nTraceback (most recent call last):\n  File ...\n"
+        "OSError: libavutil.so.59: cannot open shared object file: No such file or directory\n"
+        "FFmpeg version 6:\nOSError: libavutil.so.58: cannot open shared object file: No such file\n"
+    )
+    notice = torchcodec_notice(text)
+    assert "\n" not in notice
+    assert "libavutil.so.59, libavutil.so.58 not found" in notice
+    assert "PyAV" in notice and "apt-get install libavutil57 libavcodec59" in notice
+    assert "cannot be loaded: undefined symbol: foo." in torchcodec_notice("\nundefined symbol: foo\nmore")
+
+
+# torchcodec is made to fail as it does without FFmpeg: the dynamic loader cannot open libavutil.
+# Then a small video dataset is written and read back, as `lerobot-dsvla-record` and `lerobot-train`
+# do. Phase 1 (before the plugin) shows LeRobot's own output, phase 2 the plugin's.
+_NO_FFMPEG_SCRIPT = """
+import logging, sys
+import numpy as np
+import torch
+
+AVUTIL = {8: 60, 7: 59, 6: 58, 5: 57, 4: 56}
+load_library = torch.ops.load_library
+
+def without_ffmpeg(path):
+    name = str(path)
+    if "torchcodec" in name:
+        major = int(name.rsplit("core", 1)[1].split(".")[0]) if "core" in name else 8
+        raise OSError(f"libavutil.so.{AVUTIL[major]}: cannot open shared object file: No such file or directory")
+    return load_library(path)
+
+torch.ops.load_library = without_ffmpeg
+logging.basicConfig(level=logging.INFO, stream=sys.stderr, format="%(levelname)s %(message)s")
+from lerobot.utils.import_utils import get_safe_default_video_backend
+assert get_safe_default_video_backend() == "pyav"
+print("=== with the plugin ===", file=sys.stderr, flush=True)
+import lerobot_dsvla  # noqa: F401
+from lerobot.configs.default import DatasetConfig
+from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+backend = DatasetConfig(repo_id="local/video").video_backend
+features = {
+    "observation.images.image": {"dtype": "video", "shape": (32, 32, 3), "names": ["height", "width", "channels"]},
+    "action": {"dtype": "float32", "shape": (2,), "names": None},
+}
+dataset = LeRobotDataset.create("local/video", fps=10, features=features, root=sys.argv[1], use_videos=True)
+for t in range(6):
+    frame = np.full((32, 32, 3), 40 * t, dtype=np.uint8)
+    dataset.add_frame({"observation.images.image": frame, "action": np.zeros(2, np.float32), "task": "t"})
+dataset.save_episode()
+dataset.finalize()
+loaded = LeRobotDataset("local/video", root=sys.argv[1], video_backend=backend)
+image = loaded[3]["observation.images.image"]
+print("RESULT", backend, tuple(image.shape), round(float(image.float().mean()), 3))
+"""
+
+
+def test_missing_ffmpeg_is_one_line_and_videos_decode_with_pyav(tmp_path):
+    run = subprocess.run(
+        [sys.executable, "-c", _NO_FFMPEG_SCRIPT, str(tmp_path / "video")],
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
+    assert run.returncode == 0, run.stderr[-3000:]
+    lerobots_own, with_plugin = run.stderr.split("=== with the plugin ===")
+    # The simulated failure reproduces LeRobot's traceback wall...
+    assert lerobots_own.count("Traceback") >= 5 and len(lerobots_own.splitlines()) > 50
+    # ...which the plugin turns into one line, logged once for two backend choices.
+    torchcodec_lines = [line for line in with_plugin.splitlines() if "torchcodec" in line]
+    assert len(torchcodec_lines) == 1, with_plugin
+    assert "Traceback" not in with_plugin
+    assert "libavutil.so.60" in torchcodec_lines[0] and "apt-get install" in torchcodec_lines[0]
+    # LeRobot's PyAV fallback decodes the frame that was written (value 120 at t=3).
+    result = run.stdout.split("RESULT ")[1].split()
+    backend, mean = result[0], float(result[-1])
+    assert backend == "pyav"
+    assert "(3, 32, 32)" in run.stdout
+    assert abs(mean - 120 / 255) < 0.02

@@ -13,13 +13,18 @@ discovery stays cheap.
 
 from typing import TYPE_CHECKING, Any
 
-from lerobot_dsvla.data import install_column_queries, install_per_key_delta_timestamps
+from lerobot_dsvla.data import (
+    install_column_queries,
+    install_per_key_delta_timestamps,
+    install_video_backend_notice,
+)
 from lerobot_dsvla.envs.configs import LiberoPerturbedEnvConfig
 from lerobot_dsvla.policies.dsvla.configuration_dsvla import DSVLAConfig
 from lerobot_dsvla.policies.dsvla.processor_dsvla import BinarizeGripperStep, make_dsvla_pre_post_processors
 
 install_per_key_delta_timestamps()
 install_column_queries()
+install_video_backend_notice()
 
 __version__ = "0.1.0"
 

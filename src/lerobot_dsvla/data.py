@@ -1,4 +1,4 @@
-"""Per-key history lengths for LeRobot's dataset loader.
+"""Hooks into LeRobot's dataset loading: per-key history lengths, and a quiet video-decoder fallback.
 
 LeRobot gives one ``observation_delta_indices`` list to every ``observation.*`` key, so a 16-step
 state history would also decode 16 frames of every camera per sample (measured on a local LIBERO
@@ -6,16 +6,24 @@ dataset: 106 ms per sample against 47 ms with the history on the state alone). A
 defines ``delta_indices_for(key)`` gets its frames per key instead; every other config is resolved
 by LeRobot's own function, untouched.
 
-The reader itself also decodes whole rows to return one column; :func:`install_column_queries`
-makes it read the queried column only (same result, several times faster for image datasets).
+The reader also decodes whole rows to return one column; :func:`install_column_queries` makes a
+reader with per-key delta indices read the queried column only (same result, several times faster
+for image datasets). Readers with LeRobot's own layout (ACT, diffusion, any config without
+``delta_indices_for``) keep LeRobot's own query.
 
-Both hooks are installed when :mod:`lerobot_dsvla` is imported (which LeRobot's plugin discovery
+When torchcodec cannot load FFmpeg's libraries, LeRobot falls back to PyAV after logging the
+loader's tracebacks (about 100 lines); :func:`install_video_backend_notice` turns them into one
+line that says what is missing and how to install it.
+
+All hooks are installed when :mod:`lerobot_dsvla` is imported (which LeRobot's plugin discovery
 does). Without them the policy still trains correctly, only slower: the model keeps the last image
 frame when it receives a history of them.
 """
 
 from __future__ import annotations
 
+import logging
+import re
 from collections.abc import Callable
 from typing import Any
 
@@ -49,14 +57,34 @@ def install_per_key_delta_timestamps() -> None:
         factory.resolve_delta_timestamps = resolve_delta_timestamps_per_key(factory.resolve_delta_timestamps)
 
 
+def reads_per_key_history(reader: Any) -> bool:
+    """Whether a LeRobot ``DatasetReader`` was given per-key delta indices.
+
+    LeRobot's own resolution gives every ``observation.*`` key the same delta indices (or none), so
+    a reader whose observation keys load different frames was built from per-key delta timestamps:
+    DS-VLA's (history on the state, one camera frame), or a user's own.
+    """
+    delta_indices = reader.delta_indices or {}
+    per_observation_key = {
+        tuple(delta_indices[key]) if key in delta_indices else None
+        for key in reader._meta.features
+        if key.startswith("observation.")
+    }
+    return len(per_observation_key) > 1
+
+
 def _query_hf_dataset_by_column(self: Any, query_indices: dict[str, list[int]]) -> dict:
-    """LeRobot's ``DatasetReader._query_hf_dataset`` reading only the queried column.
+    """LeRobot's ``DatasetReader._query_hf_dataset``, reading only the queried column.
 
     The stock version indexes ``hf_dataset[key][rows]``, which decodes every column of those rows,
     images included, to return one of them: for a 16-step state history on an image dataset that
     is 48 PNG decodes per sample for nothing (measured here: 22.7 ms against 3.0 ms per query with
-    ``select_columns``). Same rows, same tensors; video keys are skipped as before.
+    ``select_columns``). Same rows, same tensors; video keys are skipped as before. Readers without
+    per-key delta indices (:func:`reads_per_key_history`) run LeRobot's own query.
     """
+    if not reads_per_key_history(self):
+        return getattr(_query_hf_dataset_by_column, _ORIGINAL_ATTR)(self, query_indices)
+
     import torch
 
     result: dict = {}
@@ -80,3 +108,63 @@ def install_column_queries() -> None:
         original = DatasetReader._query_hf_dataset
         _query_hf_dataset_by_column.__dict__[_ORIGINAL_ATTR] = original
         DatasetReader._query_hf_dataset = _query_hf_dataset_by_column
+
+
+# ---- torchcodec without FFmpeg ------------------------------------------------------------------
+
+FFMPEG_INSTALL_HINT = (
+    "to use torchcodec, install FFmpeg's shared libraries (versions 4 to 8), e.g. on Debian 12: "
+    "apt-get install libavutil57 libavcodec59 libavformat59 libavdevice59 libavfilter8 libswscale6 "
+    "libswresample4"
+)
+"""How to make torchcodec load (Debian's FFmpeg 5.1 packages)."""
+
+_LEROBOT_FALLBACK_MARK = "'torchcodec' is installed but cannot be loaded"
+_VIDEO_BACKEND_LOGGER = "lerobot.utils.import_utils"  # where LeRobot logs its decoder fallback
+
+
+def torchcodec_notice(error_text: str) -> str:
+    """One line saying why torchcodec failed to load and how to fix it, from its error text."""
+    missing = list(
+        dict.fromkeys(re.findall(r"(lib[\w.+-]+\.so[\w.]*): cannot open shared object", error_text))
+    )
+    if missing:
+        cause = f"FFmpeg's libraries are missing ({', '.join(missing)} not found)"
+    else:
+        lines = [line.strip() for line in error_text.splitlines() if line.strip()]
+        cause = lines[0] if lines else "unknown error"
+    return (
+        f"torchcodec cannot be loaded: {cause}. LeRobot decodes videos with PyAV instead (slower); "
+        f"{FFMPEG_INSTALL_HINT}."
+    )
+
+
+class TorchcodecFallbackFilter(logging.Filter):
+    """Shortens LeRobot's torchcodec-fallback warning to :func:`torchcodec_notice`, once per process.
+
+    LeRobot logs ``f"{error}\\n'torchcodec' is installed but cannot be loaded ..."`` each time it
+    picks a video backend, where ``error`` holds the tracebacks of every FFmpeg version torchcodec
+    tried. The full text stays available at DEBUG level on this module's logger.
+    """
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.reported = False
+
+    def filter(self, record: logging.LogRecord) -> bool:
+        message = record.getMessage()
+        if _LEROBOT_FALLBACK_MARK not in message:
+            return True
+        logging.getLogger(__name__).debug("torchcodec failed to load:\n%s", message)
+        if self.reported:
+            return False
+        self.reported = True
+        record.msg, record.args = torchcodec_notice(message.split(_LEROBOT_FALLBACK_MARK)[0]), None
+        return True
+
+
+def install_video_backend_notice() -> None:
+    """Filter LeRobot's decoder-fallback warning down to one line (idempotent)."""
+    logger = logging.getLogger(_VIDEO_BACKEND_LOGGER)
+    if not any(isinstance(f, TorchcodecFallbackFilter) for f in logger.filters):
+        logger.addFilter(TorchcodecFallbackFilter())
