@@ -11,6 +11,7 @@ from __future__ import annotations
 import json
 import logging
 import os
+from collections import OrderedDict
 from pathlib import Path
 
 import torch
@@ -121,19 +122,38 @@ def text_hidden_size(model: nn.Module) -> int:
 class VLMBackbone(nn.Module):
     """Encode camera images and an instruction into the VLM's selected hidden states.
 
+    Inputs are prepared on the device the images are on: for Qwen-VL image processors (Qwen2.5-VL,
+    Qwen3-VL) the resize, normalisation and patch layout run as torch ops (:func:`qwen_vl_pixel_values`,
+    equal to the processor's output), and each instruction's tokenised chat turn is computed once by
+    the processor and then reused. Other processors go through the processor on the CPU.
+
     Args:
         model: An image-text-to-text model (e.g. ``Qwen2_5_VLForConditionalGeneration``).
         processor: Its processor (tokenizer, chat template, image processor).
         layers: Indices into the tuple of hidden states (embeddings first, ``-1`` = last layer).
         image_size: Images are resized to ``image_size`` x ``image_size`` before the processor.
+        compute_dtype: If set (e.g. ``torch.bfloat16``), the VLM runs under autocast to this dtype
+            whatever the dtype its weights are stored in, and whatever autocast context surrounds it.
+        prompt_cache_size: Instructions whose tokenised prompt is kept.
     """
 
-    def __init__(self, model: nn.Module, processor: object, layers: list[int], image_size: int) -> None:
+    def __init__(
+        self,
+        model: nn.Module,
+        processor: object,
+        layers: list[int],
+        image_size: int,
+        compute_dtype: torch.dtype | None = None,
+        prompt_cache_size: int = 1024,
+    ) -> None:
         super().__init__()
         self.model = model
         self.processor = processor
         self.layers = list(layers)
         self.image_size = image_size
+        self.compute_dtype = compute_dtype
+        self.prompt_cache_size = prompt_cache_size
+        self._prompt_cache: OrderedDict[tuple[str, int], dict[str, Tensor]] = OrderedDict()
         _patch_convs_as_matmul(model)
         num_states = int((getattr(model.config, "text_config", None) or model.config).num_hidden_layers)
         for layer in self.layers:
@@ -150,13 +170,24 @@ class VLMBackbone(nn.Module):
                 setattr(image_processor, attr, pixels)
         if isinstance(getattr(image_processor, "size", None), dict):
             image_processor.size = {"shortest_edge": pixels, "longest_edge": pixels}
+        self.pixels_on_device = (
+            _is_qwen_vl_image_processor(image_processor)
+            and image_size % (image_processor.patch_size * image_processor.merge_size) == 0
+        )
 
     @property
     def hidden_size(self) -> int:
         return text_hidden_size(self.model)
 
     def freeze(self, whole: bool, vision_only: bool) -> None:
-        """Freeze the whole VLM, or only its vision encoder."""
+        """Freeze the whole VLM, or only its vision encoder, and every part the policy never uses.
+
+        Parameters that cannot receive a gradient stay frozen in any case, so the optimizer keeps no
+        state for them and DDP has nothing unused to look for: an untied ``lm_head`` (the policy
+        reads hidden states, never logits), and the decoder layers (and final norm) after the deepest
+        selected hidden state. Trainable parameters are kept in float32, the master weights AdamW
+        updates (bf16 weights lose most updates at lr 1e-5); frozen ones keep their storage dtype.
+        """
         if whole:
             self.model.requires_grad_(False)
         elif vision_only:
@@ -167,9 +198,36 @@ class VLMBackbone(nn.Module):
                     "(looked for `.visual`, `.vision_tower`, `.vision_model`)."
                 )
             vision.requires_grad_(False)
+        for module in self.unused_modules():
+            module.requires_grad_(False)
+        for param in self.model.parameters():
+            if param.requires_grad and param.dtype != torch.float32:
+                param.data = param.data.float()
+
+    def unused_modules(self) -> list[nn.Module]:
+        """Modules of the VLM whose output never reaches the selected hidden states."""
+        unused: list[nn.Module] = []
+        output = self.model.get_output_embeddings() if hasattr(self.model, "get_output_embeddings") else None
+        embeddings = (
+            self.model.get_input_embeddings() if hasattr(self.model, "get_input_embeddings") else None
+        )
+        if output is not None and (embeddings is None or output.weight is not embeddings.weight):
+            unused.append(output)
+        decoder = _text_decoder(self.model)
+        if decoder is not None:
+            layers = decoder.layers
+            num_states = len(layers) + 1
+            deepest = max(i % num_states for i in self.layers)
+            # hidden_states[k] (k < L) is the input of layer k; hidden_states[L] is norm(last layer).
+            if deepest < len(layers):
+                unused.extend(layers[deepest:])
+                norm = getattr(decoder, "norm", None)
+                if isinstance(norm, nn.Module):
+                    unused.append(norm)
+        return unused
 
     def build_inputs(self, images: list[Tensor], instructions: list[str]) -> dict[str, Tensor]:
-        """Tokenise the chat turns and process the images.
+        """Tokenise the chat turns and process the images, on the images' device.
 
         Args:
             images: One tensor per camera, each [B, 3, H, W] float in [0, 1].
@@ -178,6 +236,21 @@ class VLMBackbone(nn.Module):
         batch = images[0].shape[0]
         if len(instructions) != batch:
             raise ValueError(f"Got {len(instructions)} instructions for a batch of {batch} observations.")
+        resized = self.resize(images)
+        if not self.pixels_on_device:
+            return self.processor_inputs(resized, instructions)
+        device = resized[0].device
+        # [B, cameras, 3, H, W] -> images in the processor's order: sample by sample, cameras in order.
+        stacked = torch.stack(resized, dim=1).flatten(0, 1)
+        pixel_values, grid = qwen_vl_pixel_values(stacked, self.processor.image_processor)
+        prompts = [self._prompt(text, len(images)) for text in instructions]
+        inputs = _pad_prompts(prompts, self.processor.tokenizer, device)
+        inputs["pixel_values"] = pixel_values
+        inputs["image_grid_thw"] = grid.to(device).repeat(stacked.shape[0], 1)
+        return inputs
+
+    def resize(self, images: list[Tensor]) -> list[Tensor]:
+        """The cameras as float [B, 3, image_size, image_size] in [0, 1] (bilinear resize if needed)."""
         size = (self.image_size, self.image_size)
         resized = [
             nn.functional.interpolate(img.float(), size=size, mode="bilinear", align_corners=False)
@@ -185,21 +258,45 @@ class VLMBackbone(nn.Module):
             else img.float()
             for img in images
         ]
-        resized = [img.clamp(0.0, 1.0).cpu() for img in resized]
-        content = [{"type": "image"} for _ in images]
-        texts = [
-            self.processor.apply_chat_template(
-                [{"role": "user", "content": [*content, {"type": "text", "text": text}]}],
-                add_generation_prompt=False,
-                tokenize=False,
-            )
-            for text in instructions
-        ]
-        per_sample = [[img[b] for img in resized] for b in range(batch)]
+        return [img.clamp(0.0, 1.0) for img in resized]
+
+    def processor_inputs(self, images: list[Tensor], instructions: list[str]) -> dict[str, Tensor]:
+        """The Hugging Face processor's inputs for ``images`` (already resized) on the CPU."""
+        images = [img.cpu() for img in images]
+        texts = [self._chat_text(text, len(images)) for text in instructions]
+        per_sample = [[img[b] for img in images] for b in range(images[0].shape[0])]
         inputs = self.processor(
             text=texts, images=per_sample, return_tensors="pt", padding=True, do_rescale=False
         )
         return dict(inputs)
+
+    def _chat_text(self, instruction: str, num_images: int) -> str:
+        content = [{"type": "image"} for _ in range(num_images)]
+        return self.processor.apply_chat_template(
+            [{"role": "user", "content": [*content, {"type": "text", "text": instruction}]}],
+            add_generation_prompt=False,
+            tokenize=False,
+        )
+
+    def _prompt(self, instruction: str, num_images: int) -> dict[str, Tensor]:
+        """The processor's text outputs (1-D, unpadded) for one instruction, computed once.
+
+        The token ids of a turn depend on the instruction and on the number and size of the images
+        only (each image becomes a fixed count of image tokens), so the processor runs once on blank
+        images of the right size and its text outputs are kept.
+        """
+        key = (instruction, num_images)
+        cached = self._prompt_cache.get(key)
+        if cached is not None:
+            self._prompt_cache.move_to_end(key)
+            return cached
+        blank = [torch.zeros(1, 3, self.image_size, self.image_size) for _ in range(num_images)]
+        full = self.processor_inputs(blank, [instruction])
+        prompt = {k: v[0] for k, v in full.items() if k not in ("pixel_values", "image_grid_thw")}
+        self._prompt_cache[key] = prompt
+        if len(self._prompt_cache) > self.prompt_cache_size:
+            self._prompt_cache.popitem(last=False)
+        return prompt
 
     def forward(self, images: list[Tensor], instructions: list[str]) -> tuple[list[Tensor], Tensor]:
         """Run the VLM.
@@ -209,12 +306,95 @@ class VLMBackbone(nn.Module):
             (True for real tokens).
         """
         device = next(self.model.parameters()).device
+        images = [img.to(device) for img in images]
         inputs = {k: v.to(device) for k, v in self.build_inputs(images, instructions).items()}
         # The base model gives the hidden states without computing vocabulary logits.
         base = getattr(self.model, "model", self.model)
-        outputs = base(**inputs, output_hidden_states=True, return_dict=True)
+        with torch.autocast(
+            device.type, dtype=self.compute_dtype or torch.float32, enabled=self.compute_dtype is not None
+        ):
+            outputs = base(**inputs, output_hidden_states=True, return_dict=True)
         hidden = [outputs.hidden_states[i] for i in self.layers]
         return hidden, inputs["attention_mask"].bool()
+
+
+def _is_qwen_vl_image_processor(image_processor: object) -> bool:
+    """Whether the image processor is Qwen-VL's (resize, normalise, patchify), which torch reproduces."""
+    names = {cls.__name__ for cls in type(image_processor).__mro__}
+    needed = ("patch_size", "temporal_patch_size", "merge_size", "image_mean", "image_std")
+    return any(n.startswith("Qwen2VLImageProcessor") for n in names) and all(
+        getattr(image_processor, a, None) is not None for a in needed
+    )
+
+
+def qwen_vl_pixel_values(images: Tensor, image_processor: object) -> tuple[Tensor, Tensor]:
+    """Qwen-VL's image preprocessing in torch, on the images' device, for images already at size.
+
+    Reproduces ``Qwen2VLImageProcessor`` for float images in [0, 1] whose sides are multiples of
+    ``patch_size * merge_size`` and whose pixel count lies within the processor's bounds (so its
+    resize keeps them as they are): with the PIL backend, the 8-bit round trip of its resize
+    (``floor(255 x) / 255``, as PIL stores uint8); then normalise with the processor's mean and std,
+    repeat each image ``temporal_patch_size`` times, and lay the patches out merge-window by
+    merge-window.
+
+    Args:
+        images: ``[N, 3, H, W]`` float in [0, 1].
+        image_processor: The Qwen-VL image processor whose settings to follow.
+
+    Returns:
+        ``pixel_values`` ``[N * (H / p) * (W / p), 3 * t * p * p]`` and the grid ``[1, 3]`` =
+        ``(1, H / p, W / p)`` of one image.
+    """
+    p = int(image_processor.patch_size)
+    t = int(image_processor.temporal_patch_size)
+    m = int(image_processor.merge_size)
+    n, c, h, w = images.shape
+    if h % (p * m) or w % (p * m):
+        raise ValueError(f"Image sides must be multiples of patch_size * merge_size = {p * m}, got {h}x{w}.")
+    x = images.float()
+    if _uses_pil(image_processor) and getattr(image_processor, "do_resize", True):
+        # transformers' PIL resize: float64 x * 255 cast to float32, truncated to uint8, then * (1 / 255).
+        x = (x.double() * 255).float().floor().clamp(0, 255).double().mul(1 / 255).float()
+    if getattr(image_processor, "do_normalize", True):
+        mean = torch.as_tensor(image_processor.image_mean, dtype=x.dtype, device=x.device).view(1, c, 1, 1)
+        std = torch.as_tensor(image_processor.image_std, dtype=x.dtype, device=x.device).view(1, c, 1, 1)
+        x = (x - mean) / std
+    gh, gw = h // p, w // p
+    x = x.unsqueeze(1).expand(n, t, c, h, w)
+    x = x.reshape(n, 1, t, c, gh // m, m, p, gw // m, m, p).permute(0, 1, 4, 7, 5, 8, 3, 2, 6, 9)
+    pixel_values = x.reshape(n * gh * gw, c * t * p * p)
+    return pixel_values, torch.tensor([[1, gh, gw]], dtype=torch.long)
+
+
+def _uses_pil(image_processor: object) -> bool:
+    return any(cls.__name__.endswith("Pil") for cls in type(image_processor).__mro__)
+
+
+def _pad_prompts(
+    prompts: list[dict[str, Tensor]], tokenizer: object, device: torch.device
+) -> dict[str, Tensor]:
+    """Stack per-sample text inputs into a batch, padded as the tokenizer pads (side and id)."""
+    length = max(int(p["input_ids"].shape[0]) for p in prompts)
+    left = getattr(tokenizer, "padding_side", "right") == "left"
+    pad_values = {"input_ids": int(tokenizer.pad_token_id or 0)}
+    out: dict[str, Tensor] = {}
+    for key in prompts[0]:
+        rows = []
+        for prompt in prompts:
+            row = prompt[key].to(device)
+            pad = row.new_full((length - row.shape[0],), pad_values.get(key, 0))
+            rows.append(torch.cat([pad, row] if left else [row, pad]))
+        out[key] = torch.stack(rows)
+    return out
+
+
+def _text_decoder(model: nn.Module) -> nn.Module | None:
+    """The language model's decoder (the module holding ``layers`` and ``norm``), if found."""
+    base = getattr(model, "model", model)
+    for candidate in (getattr(base, "language_model", None), base):
+        if candidate is not None and isinstance(getattr(candidate, "layers", None), nn.ModuleList):
+            return candidate
+    return None
 
 
 def _patch_convs_as_matmul(model: nn.Module) -> None:
