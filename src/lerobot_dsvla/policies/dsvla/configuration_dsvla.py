@@ -15,6 +15,7 @@ from lerobot.optim import AdamWConfig, CosineDecayWithWarmupSchedulerConfig
 from lerobot.utils.constants import ACTION, OBS_IMAGES, OBS_STATE
 
 HEAD_TYPES = ("dendritic", "lif", "mlp")
+COMPUTE_DTYPES = ("float32", "bfloat16")
 STATE_UPDATES = ("overwrite", "integrate")
 ROUND_TARGETS = ("same", "consecutive")
 # The five hidden states before the last one, one cross-attention block each (NeuroVLA's public
@@ -52,6 +53,13 @@ class DSVLAConfig(PreTrainedConfig):
             ``W_p``. The default is the five states before the last, ``hidden_states[-6:-1]``.
         vlm_revision: Optional Hub revision of the VLM.
         vlm_torch_dtype: dtype the VLM weights are loaded in ("auto", "float32", "bfloat16", ...).
+            Trainable weights are then kept in float32 whatever it says (the master weights AdamW
+            updates), so "bfloat16" saves memory for the frozen parts only.
+        dtype: Compute precision, LeRobot's policy field (``lerobot-train`` maps it to accelerate's
+            ``mixed_precision``). "bfloat16": the VLM computes under bf16 autocast (in training and at
+            inference alike) while trainable weights and optimizer state stay float32 and the state
+            encoder, FiLM and spiking head compute in float32 (autocast off there). "float32": all
+            float32.
         trust_remote_code: Let ``transformers`` run code shipped with the VLM. Off unless you opt in.
         vlm_image_backend: Image-processor backend of the VLM processor ("pil", "torchvision" or
             "auto" for the processor's default). "pil" is much faster for a few small images.
@@ -111,6 +119,7 @@ class DSVLAConfig(PreTrainedConfig):
     vlm_layers: list[int] = field(default_factory=lambda: list(DEFAULT_VLM_LAYERS))
     vlm_revision: str | None = None
     vlm_torch_dtype: str = "auto"
+    dtype: str = "float32"
     trust_remote_code: bool = False
     vlm_image_backend: str = "pil"
     freeze_vlm: bool = False
@@ -204,6 +213,11 @@ class DSVLAConfig(PreTrainedConfig):
             )
         if not self.vlm_layers:
             raise ValueError("vlm_layers must select at least one hidden layer, e.g. [-1].")
+        if self.dtype not in COMPUTE_DTYPES:
+            raise ValueError(
+                f"dtype must be one of {COMPUTE_DTYPES} (the compute precision; trainable weights stay "
+                f"float32 either way), got {self.dtype!r}."
+            )
         if self.query_dim % self.query_num_heads != 0:
             raise ValueError(
                 f"query_dim={self.query_dim} must be divisible by query_num_heads={self.query_num_heads}."

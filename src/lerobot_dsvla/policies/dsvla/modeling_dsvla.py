@@ -76,7 +76,8 @@ class DSVLAModel(nn.Module):
     def __init__(self, config: DSVLAConfig, vlm: nn.Module, processor: Any) -> None:
         super().__init__()
         self.config = config
-        self.vlm = VLMBackbone(vlm, processor, config.vlm_layers, config.image_size)
+        compute_dtype = torch.bfloat16 if config.dtype == "bfloat16" else None
+        self.vlm = VLMBackbone(vlm, processor, config.vlm_layers, config.image_size, compute_dtype)
         self.vlm.freeze(config.freeze_vlm, config.freeze_vision_tower)
         self.queries = ActionQueryExtractor(
             num_queries=config.chunk_size,
@@ -111,6 +112,13 @@ class DSVLAModel(nn.Module):
             One chunk ``[B, chunk_size, action_dim]`` per round, and per-round dynamics (empty
             dicts unless requested or for the MLP head).
         """
+        with torch.autocast(features.device.type, enabled=False):
+            # Membrane arithmetic and threshold tests in float32, whatever autocast surrounds the call.
+            return self._rounds(features.float(), states.float(), record_dynamics)
+
+    def _rounds(
+        self, features: Tensor, states: Tensor, record_dynamics: bool
+    ) -> tuple[list[Tensor], list[dict[str, Tensor]]]:
         chunks: list[Tensor] = []
         dynamics: list[dict[str, Tensor]] = []
         head_state: HeadState | None = None
