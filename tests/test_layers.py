@@ -18,7 +18,7 @@ SRC = REPO / "src"
 PACKAGE = "lerobot_dsvla"
 
 LAYERS: tuple[tuple[str, ...], ...] = (
-    ("neurons",),
+    ("neurons", "presets"),
     ("policies", "data"),
     ("envs", "experts", ""),  # "" is the package root: registration of the policy and env types
     ("analysis",),

@@ -37,10 +37,15 @@ def backbone(tmp_path_factory):
     return write_tiny_backbone(tmp_path_factory.mktemp("vlm"))
 
 
-def test_tiny_cpu_preset_file_matches_the_quickstart():
-    preset = json.loads((REPO / "configs/policy/dsvla_tiny_cpu.json").read_text())["policy"]
-    preset.pop("vlm_model_name")
-    assert preset == TINY_CPU_POLICY
+def test_tiny_cpu_preset_is_one_file_shipped_with_the_package():
+    from lerobot_dsvla.presets import load_preset
+
+    checkout = REPO / "configs/policy/dsvla_tiny_cpu.json"
+    assert checkout.resolve() == (REPO / "src/lerobot_dsvla/presets/dsvla_tiny_cpu.json").resolve()
+    assert load_preset() == json.loads(checkout.read_text())
+    assert "vlm_model_name" not in TINY_CPU_POLICY and TINY_CPU_POLICY["type"] == "dsvla"
+    with pytest.raises(FileNotFoundError, match="available:.*dsvla_tiny_cpu.json"):
+        load_preset("nope.json")
 
 
 def test_train_writes_a_checkpoint_that_loads(dataset, backbone, tmp_path):

@@ -31,43 +31,13 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from lerobot_dsvla.presets import tiny_cpu_policy
+
 logger = logging.getLogger(__name__)
 
-# The tiny CPU setting (also in configs/policy/dsvla_tiny_cpu.json; a test keeps the two equal).
-# Three departures from the paper's setting. Two are for learning within minutes of CPU training
-# (measured on the quickstart's demonstrations, L1 of the final round): gradients cross the round
-# boundary (tbptt_steps=16: 0.15 against 0.42 with the cut at 8 after 400 steps, where round 1
-# cannot shape the neuron states it inherits) and a wider surrogate (slope 5: 0.131 against 0.169
-# at 600 steps). The third is for acting: it executes whole chunks (n_action_steps=8, starVLA's
-# LIBERO setting). The cumulative-mean readout restarts each round, so a chunk's first action rests
-# on one membrane sample and is its least accurate (L1 0.14 against 0.08-0.11 for positions 1-7 on
-# these demonstrations); re-planning every step executes only that one.
-TINY_CPU_POLICY: dict[str, Any] = {
-    "type": "dsvla",
-    "vlm_layers": [-1],
-    "vlm_torch_dtype": "float32",
-    "device": "cpu",
-    "image_size": 56,
-    "chunk_size": 8,
-    "n_action_steps": 8,
-    "state_history": 16,
-    "query_dim": 64,
-    "query_num_heads": 4,
-    "gru_hidden_size": 32,
-    "film_proj_dim": 32,
-    "head_type": "dendritic",
-    "head_hidden_size": 256,
-    "head_num_layers": 3,
-    "head_num_branches": 2,
-    "use_inhibitory_gate": True,
-    "tbptt_steps": 16,
-    "surrogate_slope": 5.0,
-    "optimizer_lr": 1e-3,
-    "optimizer_lr_vlm": 1e-3,
-    "scheduler_warmup_steps": 50,
-    "scheduler_decay_steps": 2000,
-    "push_to_hub": False,
-}
+# The tiny CPU setting, shipped once as package data (its departures from the paper are listed in
+# `lerobot_dsvla.presets`).
+TINY_CPU_POLICY: dict[str, Any] = tiny_cpu_policy()
 
 DONE_MARKER = ".complete.json"
 
