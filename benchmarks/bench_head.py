@@ -80,7 +80,7 @@ def per_step_reference(head: DendriticSpikingHead, rounds: list[Tensor]) -> Tens
     actions = None
     for x in rounds:
         weights = [layer.weight * layer.mask for layer in layers]
-        params = [(ly.branch_decay, ly.soma_decay, ly.skip, ly.threshold) for ly in layers]
+        params = [ly.step_parameters() for ly in layers]
         T = x.shape[1]
         running = torch.zeros(B, head.hidden_size, dtype=x.dtype)
         outs = []
@@ -89,7 +89,7 @@ def per_step_reference(head: DendriticSpikingHead, rounds: list[Tensor]) -> Tens
             for i, layer in enumerate(layers):
                 current = F.linear(h, weights[i], layer.bias).view(B, layer.num_neurons, layer.num_branches)
                 gate = torch.sigmoid(layer.gate(h)) if layer.gate is not None else None
-                z, states[i] = dhlif_step(current, gate, states[i], *params[i], layer.surrogate_slope)
+                z, states[i] = dhlif_step(current, gate, states[i], params[i])
                 h = z
             running = running + states[-1].membrane
             outs.append(head.readout(running / (t + 1)))
@@ -123,11 +123,11 @@ def multi_step_premasked(head: DendriticSpikingHead, rounds: list[Tensor], weigh
         for i, layer in enumerate(layers):
             current = F.linear(h, weights[i], layer.bias).view(B, T, layer.num_neurons, layer.num_branches)
             gate = torch.sigmoid(layer.gate(h)) if layer.gate is not None else None
-            params = (layer.branch_decay, layer.soma_decay, layer.skip, layer.threshold)
+            params = layer.step_parameters()
             spikes, membranes = [], []
             for t in range(T):
                 g_t = gate[:, t] if gate is not None else None
-                z, states[i] = dhlif_step(current[:, t], g_t, states[i], *params, layer.surrogate_slope)
+                z, states[i] = dhlif_step(current[:, t], g_t, states[i], params)
                 spikes.append(z)
                 membranes.append(states[i].membrane)
             h = torch.stack(spikes, dim=1)

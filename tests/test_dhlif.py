@@ -7,6 +7,7 @@ import torch
 
 from lerobot_dsvla.neurons import (
     DHLIFLayer,
+    DHLIFParameters,
     DHLIFState,
     FastSigmoidSpike,
     FastSigmoidSurrogate,
@@ -87,9 +88,9 @@ def reference_dhlif(layer: DHLIFLayer, x: torch.Tensor) -> tuple[torch.Tensor, t
     return torch.stack(spikes, 1), torch.stack(membranes, 1), gate
 
 
-def make_layer(gated: bool, seed: int = 0) -> DHLIFLayer:
+def make_layer(gated: bool, seed: int = 0, **kwargs) -> DHLIFLayer:
     torch.manual_seed(1234)
-    layer = DHLIFLayer(D, N, NB, use_inhibitory_gate=gated, mask_seed=seed).double()
+    layer = DHLIFLayer(D, N, NB, use_inhibitory_gate=gated, mask_seed=seed, **kwargs).double()
     with torch.no_grad():
         layer.threshold.uniform_(0.05, 0.3)  # low thresholds so spikes occur within 8 steps
         layer.skip_logit.fill_(0.7)
@@ -123,14 +124,69 @@ def test_dhlif_step_single_step_by_hand() -> None:
     current = torch.tensor([[[1.0, 3.0]]])  # [B=1, N=1, nb=2]
     gate = torch.tensor([[0.5]])
     state = DHLIFState(dendrite=torch.tensor([[[2.0, 0.0]]]), membrane=torch.tensor([[1.0]]))
-    beta = torch.tensor([[0.5, 0.25]])
-    z, new = dhlif_step(
-        current, gate, state, beta, torch.tensor([0.9]), torch.tensor(0.1), torch.tensor([2.0]), 25.0
+    params = DHLIFParameters(
+        branch_decay=torch.tensor([[0.5, 0.25]]),
+        soma_decay=torch.tensor([0.9]),
+        skip=torch.tensor(0.1),
+        threshold=torch.tensor([2.0]),
     )
+    z, new = dhlif_step(current, gate, state, params)
     # I~ = [0.5, 1.5]; d = [0.5*2 + 0.5*0.5, 0.25*0 + 0.75*1.5] = [1.25, 1.125]; u~ = 0.9 + 2.375 + 0.1
     torch.testing.assert_close(new.dendrite, torch.tensor([[[1.25, 1.125]]]))
     assert z.item() == 1.0
     torch.testing.assert_close(new.membrane, torch.tensor([[3.375 - 2.0]]))
+
+
+def test_layer_spikes_through_its_surrogate_function() -> None:
+    default = make_layer(True)
+    assert type(default.surrogate_function) is FastSigmoidSurrogate
+    assert default.surrogate_function.slope == default.surrogate_slope == 25.0
+    assert default.step_parameters().surrogate is default.surrogate_function
+    assert DHLIFLayer(D, N, NB, surrogate_slope=5.0).surrogate_function.slope == 5.0
+
+    class StraightThrough(torch.autograd.Function):  # Heaviside forward, derivative 1 backward
+        @staticmethod
+        def forward(ctx, v: torch.Tensor) -> torch.Tensor:
+            return (v >= 0).to(v.dtype)
+
+        @staticmethod
+        def backward(ctx, grad: torch.Tensor) -> torch.Tensor:
+            return grad
+
+    def straight_through(v: torch.Tensor) -> torch.Tensor:
+        return StraightThrough.apply(v)
+
+    x = 2.0 * torch.randn(B, 1, D, dtype=torch.float64, generator=torch.Generator().manual_seed(3))
+    layers = [make_layer(True), make_layer(True, surrogate_function=straight_through)]
+    grads = []
+    for layer in layers:
+        out = layer(x)
+        out.spikes.sum().backward()
+        grads.append(layer.threshold.grad)
+    assert torch.equal(layers[0](x).spikes, layers[1](x).spikes)  # same forward
+    # One step from rest: z = H(u~ - theta) with u~ independent of theta, so dz/dtheta = -H'(u~ - theta).
+    torch.testing.assert_close(grads[1], torch.full((N,), -float(B), dtype=torch.float64))
+    p = layers[0]
+    current = torch.einsum("ij,sj->si", p.weight.detach() * p.mask, x[:, 0]) + p.bias.detach()
+    gate = torch.sigmoid(x[:, 0] @ p.gate.weight.detach().T + p.gate.bias.detach())
+    dendrite = (1 - torch.sigmoid(p.branch_tau.detach())) * ((1 - gate)[:, :, None] * current.view(B, N, NB))
+    v = dendrite.sum(-1) - p.threshold.detach()
+    torch.testing.assert_close(grads[0], -(1.0 / (1.0 + 25.0 * v.abs()) ** 2).sum(0))
+
+
+def test_parameter_and_buffer_names_are_unchanged() -> None:
+    # Checkpoints written before the surrogate became a submodule load with these exact keys.
+    assert set(make_layer(True).state_dict()) == {
+        "weight",
+        "bias",
+        "mask",
+        "gate.weight",
+        "gate.bias",
+        "branch_tau",
+        "soma_decay_logit",
+        "skip_logit",
+        "threshold",
+    }
 
 
 def test_state_carries_across_calls() -> None:

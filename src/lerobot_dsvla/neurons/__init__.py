@@ -3,6 +3,7 @@
 from lerobot_dsvla.neurons.dhlif import (
     DHLIFLayer,
     DHLIFOutput,
+    DHLIFParameters,
     DHLIFState,
     complementary_branch_mask,
     dhlif_step,
@@ -12,6 +13,7 @@ from lerobot_dsvla.neurons.surrogate import FastSigmoidSpike, FastSigmoidSurroga
 __all__ = [
     "DHLIFLayer",
     "DHLIFOutput",
+    "DHLIFParameters",
     "DHLIFState",
     "FastSigmoidSpike",
     "FastSigmoidSurrogate",

@@ -21,7 +21,10 @@ one bounded skip coefficient per layer, and ``theta`` a learnable threshold per 
 touches the incoming current, so it never erases what the branches have already stored.
 
 Code layout follows Norse: :func:`dhlif_step` is a pure single-step function
-``(current, gate, state, params) -> (spikes, state)`` over a small :class:`DHLIFState` NamedTuple.
+``(current, gate, state, params) -> (spikes, state)`` over two small NamedTuples, :class:`DHLIFState`
+and :class:`DHLIFParameters` (as Norse's ``LIFState`` and ``LIFParameters``). The spike nonlinearity is
+an argument, as SpikingJelly's ``surrogate_function``: by default the layer's
+:class:`~lerobot_dsvla.neurons.surrogate.FastSigmoidSurrogate`.
 :class:`DHLIFLayer` works in SpikingJelly's multi-step mode: since the layer has no recurrent synapses,
 the masked synaptic product and the gate product are computed once for all ``B * T`` rows and only the
 cheap elementwise recurrence loops over ``T``.
@@ -42,16 +45,26 @@ the gate.
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from typing import NamedTuple
 
 import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from lerobot_dsvla.neurons.surrogate import spike
+from lerobot_dsvla.neurons.surrogate import FastSigmoidSurrogate
 
-__all__ = ["DHLIFLayer", "DHLIFOutput", "DHLIFState", "complementary_branch_mask", "dhlif_step"]
+__all__ = [
+    "DHLIFLayer",
+    "DHLIFOutput",
+    "DHLIFParameters",
+    "DHLIFState",
+    "complementary_branch_mask",
+    "dhlif_step",
+]
+
+Surrogate = Callable[[Tensor], Tensor]
+"""A spike function: Heaviside of ``u - theta`` forward, a surrogate derivative backward."""
 
 
 class DHLIFState(NamedTuple):
@@ -64,6 +77,26 @@ class DHLIFState(NamedTuple):
 
     dendrite: Tensor
     membrane: Tensor
+
+
+class DHLIFParameters(NamedTuple):
+    """Parameters of DH-LIF neurons for :func:`dhlif_step`, in their constrained form.
+
+    :meth:`DHLIFLayer.step_parameters` builds them from a layer's learnable logits.
+
+    Attributes:
+        branch_decay: Branch decay ``beta`` in (0, 1), shape ``[N, nb]``.
+        soma_decay: Somatic decay ``lambda`` in (0, 1), shape ``[N]``.
+        skip: Membrane skip coefficient ``alpha`` (scalar tensor).
+        threshold: Firing threshold ``theta``, shape ``[N]``.
+        surrogate: Spike function applied to ``u~ - theta`` (default: fast sigmoid, slope 25).
+    """
+
+    branch_decay: Tensor
+    soma_decay: Tensor
+    skip: Tensor
+    threshold: Tensor
+    surrogate: Surrogate = FastSigmoidSurrogate()
 
 
 class DHLIFOutput(NamedTuple):
@@ -85,14 +118,7 @@ class DHLIFOutput(NamedTuple):
 
 
 def dhlif_step(
-    current: Tensor,
-    gate: Tensor | None,
-    state: DHLIFState,
-    branch_decay: Tensor,
-    soma_decay: Tensor,
-    skip: Tensor,
-    threshold: Tensor,
-    slope: float,
+    current: Tensor, gate: Tensor | None, state: DHLIFState, params: DHLIFParameters
 ) -> tuple[Tensor, DHLIFState]:
     """Advance DH-LIF neurons by one internal step.
 
@@ -101,22 +127,19 @@ def dhlif_step(
         gate: Inhibition ``g`` in (0, 1), shape ``[B, N]`` (shared by a neuron's branches), or ``None``
             for an ungated layer.
         state: Previous state (``dendrite`` ``[B, N, nb]``, post-reset ``membrane`` ``[B, N]``).
-        branch_decay: Branch decay ``beta`` in (0, 1), shape ``[N, nb]``.
-        soma_decay: Somatic decay ``lambda`` in (0, 1), shape ``[N]``.
-        skip: Membrane skip coefficient ``alpha`` (scalar tensor).
-        threshold: Firing threshold ``theta``, shape ``[N]``.
-        slope: Fast-sigmoid surrogate slope.
+        params: Decays, skip coefficient, threshold and spike function of the neurons.
 
     Returns:
         Spikes ``z`` of shape ``[B, N]`` and the new state.
     """
     if gate is not None:
         current = (1.0 - gate).unsqueeze(-1) * current
-    dendrite = branch_decay * state.dendrite + (1.0 - branch_decay) * current
+    beta, theta = params.branch_decay, params.threshold
+    dendrite = beta * state.dendrite + (1.0 - beta) * current
     u_prev = state.membrane
-    u_pre = soma_decay * u_prev + dendrite.sum(dim=-1) + skip * u_prev
-    z = spike(u_pre - threshold, slope)
-    membrane = u_pre - z * threshold
+    u_pre = params.soma_decay * u_prev + dendrite.sum(dim=-1) + params.skip * u_prev
+    z = params.surrogate(u_pre - theta)
+    membrane = u_pre - z * theta
     return z, DHLIFState(dendrite=dendrite, membrane=membrane)
 
 
@@ -156,7 +179,11 @@ class DHLIFLayer(nn.Module):
         num_neurons: Number of somatic neurons ``N``.
         num_branches: Dendritic branches per neuron ``nb`` (1 gives point LIF neurons).
         use_inhibitory_gate: Whether to gate branch currents with ``g = sigmoid(W_g x + b_g)``.
-        surrogate_slope: Slope of the fast-sigmoid surrogate derivative.
+        surrogate_slope: Slope of the default surrogate, :class:`FastSigmoidSurrogate`.
+        surrogate_function: Spike function with a surrogate derivative, e.g. a
+            :class:`FastSigmoidSurrogate`; ``None`` builds the default from ``surrogate_slope``.
+            An ``nn.Module`` becomes a submodule; it must not hold parameters or buffers of its own
+            for checkpoints to keep their keys.
         branch_tau_init: Range of the uniform init of the branch time-constant logits ``tau``.
         soma_decay_init: Range of the uniform init of the somatic decay ``lambda``.
         threshold_init: Initial firing threshold of every neuron.
@@ -173,6 +200,7 @@ class DHLIFLayer(nn.Module):
         num_branches: int = 2,
         use_inhibitory_gate: bool = True,
         surrogate_slope: float = 25.0,
+        surrogate_function: Surrogate | None = None,
         branch_tau_init: tuple[float, float] = (0.0, 4.0),
         soma_decay_init: tuple[float, float] = (0.95, 0.99),
         threshold_init: float = 1.0,
@@ -196,7 +224,9 @@ class DHLIFLayer(nn.Module):
         self.num_neurons = num_neurons
         self.num_branches = num_branches
         self.use_inhibitory_gate = use_inhibitory_gate
-        self.surrogate_slope = float(surrogate_slope)
+        self.surrogate_function: Surrogate = (
+            FastSigmoidSurrogate(surrogate_slope) if surrogate_function is None else surrogate_function
+        )
         self.branch_tau_init = tuple(branch_tau_init)
         self.soma_decay_init = tuple(soma_decay_init)
         self.threshold_init = float(threshold_init)
@@ -279,6 +309,22 @@ class DHLIFLayer(nn.Module):
         """Membrane skip coefficient ``alpha = max_skip * sigmoid(rho)`` (scalar)."""
         return self.max_skip * torch.sigmoid(self.skip_logit)
 
+    @property
+    def surrogate_slope(self) -> float | None:
+        """Slope of the layer's surrogate, when it has one (``FastSigmoidSurrogate`` does)."""
+        slope = getattr(self.surrogate_function, "slope", None)
+        return None if slope is None else float(slope)
+
+    def step_parameters(self) -> DHLIFParameters:
+        """The neurons' parameters for :func:`dhlif_step` (differentiable in the layer's logits)."""
+        return DHLIFParameters(
+            branch_decay=self.branch_decay,
+            soma_decay=self.soma_decay,
+            skip=self.skip,
+            threshold=self.threshold,
+            surrogate=self.surrogate_function,
+        )
+
     def initial_state(
         self, batch_size: int, device: torch.device | None = None, dtype: torch.dtype | None = None
     ) -> DHLIFState:
@@ -330,13 +376,13 @@ class DHLIFLayer(nn.Module):
         current = F.linear(x, self.masked_weight(), self.bias).view(B, T, N, nb)
         gate = torch.sigmoid(self.gate(x)) if self.gate is not None else None
 
-        beta, lam, alpha, theta = self.branch_decay, self.soma_decay, self.skip, self.threshold
+        params = self.step_parameters()
         spikes, membranes, dendrites = [], [], []
         for t in range(T):
             if t in cut:
                 state = DHLIFState(state.dendrite.detach(), state.membrane.detach())
             g_t = gate[:, t] if gate is not None else None
-            z, state = dhlif_step(current[:, t], g_t, state, beta, lam, alpha, theta, self.surrogate_slope)
+            z, state = dhlif_step(current[:, t], g_t, state, params)
             spikes.append(z)
             membranes.append(state.membrane)
             if record:
@@ -354,5 +400,5 @@ class DHLIFLayer(nn.Module):
         return (
             f"in_features={self.in_features}, num_neurons={self.num_neurons}, "
             f"num_branches={self.num_branches}, use_inhibitory_gate={self.use_inhibitory_gate}, "
-            f"surrogate_slope={self.surrogate_slope}, mask_seed={self.mask_seed}"
+            f"mask_seed={self.mask_seed}"
         )
