@@ -13,6 +13,7 @@ from lerobot_dsvla.policies.dsvla.action_heads import (
     HeadState,
     MLPActionHead,
     build_action_head,
+    build_action_head_from_config,
 )
 
 B, T, D, H, L, A = 2, 8, 12, 16, 3, 7
@@ -234,6 +235,77 @@ def test_mlp_head_matches_hand_built_reference() -> None:
 def test_build_action_head_rejects_unknown_type() -> None:
     with pytest.raises(ValueError, match="dendritic.*lif.*mlp"):
         build_action_head("transformer", D, H, L, A, True, 25.0, 8, 0)
+
+
+def small_config(**overrides):
+    from lerobot.configs.types import FeatureType, PolicyFeature
+
+    from lerobot_dsvla.policies.dsvla.configuration_dsvla import DSVLAConfig
+
+    fields = {"query_dim": D, "query_num_heads": 4, "head_hidden_size": H, "head_num_layers": L}
+    action = PolicyFeature(type=FeatureType.ACTION, shape=(A,))
+    return DSVLAConfig(**{**fields, "output_features": {"action": action}, **overrides})
+
+
+def n_params(module: torch.nn.Module) -> int:
+    return sum(p.numel() for p in module.parameters())
+
+
+def test_build_from_config_honours_every_head_field() -> None:
+    config = small_config(
+        head_num_branches=3, use_inhibitory_gate=False, surrogate_slope=7.0, tbptt_steps=4, mask_seed=11
+    )
+    head = build_action_head_from_config(config)
+    assert isinstance(head, DendriticSpikingHead)
+    assert (head.in_features, head.hidden_size, head.num_layers, head.action_dim) == (D, H, L, A)
+    assert head.num_branches == 3 and head.tbptt_steps == 4 and not head.use_inhibitory_gate
+    for i, layer in enumerate(head.layers):
+        assert layer.num_branches == 3 and layer.gate is None
+        assert layer.surrogate_slope == 7.0 and layer.mask_seed == 11 + i
+    assert isinstance(build_action_head_from_config(small_config(head_type="mlp")), MLPActionHead)
+    # A point-neuron head keeps one branch per neuron whatever head_num_branches says.
+    lif = build_action_head_from_config(small_config(head_type="lif", head_num_branches=4))
+    assert all(layer.num_branches == 1 for layer in lif.layers)
+
+
+def test_four_branch_head_partitions_each_neuron_inputs() -> None:
+    head = build_action_head_from_config(small_config(head_num_branches=4))
+    assert all(layer.num_branches == 4 for layer in head.layers)
+    for layer in head.layers:
+        d = layer.in_features
+        mask = layer.mask.view(H, 4, d)
+        # Every input reaches exactly one branch of every neuron (disjoint subsets covering all).
+        assert torch.equal(mask.sum(dim=1), torch.ones(H, d))
+        sizes = mask.sum(dim=2)
+        assert sizes.min() >= d // 4 and sizes.max() <= -(-d // 4) and int(sizes.sum()) == H * d
+        # Per-neuron random permutations: neurons do not share one split.
+        assert len({tuple(mask[n].argmax(dim=0).tolist()) for n in range(H)}) > 1
+    out = head(torch.randn(B, T, D))
+    assert out.actions.shape == (B, T, A)
+    assert all(s.dendrite.shape == (B, H, 4) for s in out.state.layers)
+    # Branches add synapse rows (weight + bias) and a time constant each, and nothing else.
+    two = build_action_head_from_config(small_config(head_num_branches=2))
+    widths = [D] + [H] * (L - 1)
+    assert n_params(head) - n_params(two) == sum(H * 2 * (d + 1) + H * 2 for d in widths)
+
+
+def test_four_branch_head_parameters_match_the_cost_tool() -> None:
+    from lerobot_dsvla.analysis.cost import head_cost
+
+    for branches in (2, 4):
+        config = small_config(head_num_branches=branches)
+        head = build_action_head_from_config(config)
+        cost = head_cost(config)
+        assert cost.dims["branches"] == branches
+        assert cost.params == n_params(head)
+        assert cost.params_effective == cost.params - sum(int((lay.mask == 0).sum()) for lay in head.layers)
+
+
+def test_dendritic_head_needs_two_branches() -> None:
+    with pytest.raises(ValueError, match="num_branches >= 2"):
+        build_action_head("dendritic", D, H, L, A, num_branches=1)
+    with pytest.raises(ValueError, match="exceeds in_features"):
+        build_action_head("dendritic", D, H, L, A, num_branches=D + 1)
 
 
 # --------------------------------------------------------------------------- paper dimensions

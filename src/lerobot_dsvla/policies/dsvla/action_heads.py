@@ -4,8 +4,9 @@ All heads map the state-conditioned query tokens ``X`` ``[B, T, in_features]`` t
 ``[B, T, action_dim]`` and share one call signature, so the policy can swap them behind the same
 backbone, queries and FiLM fusion:
 
-- ``"dendritic"``: :class:`DendriticSpikingHead`, stacked DH-LIF layers with two complementary dendritic
-  branches per neuron and (optionally) the per-neuron inhibitory gate.
+- ``"dendritic"``: :class:`DendriticSpikingHead`, stacked DH-LIF layers with ``head_num_branches``
+  (2 in the paper) complementary dendritic branches per neuron and (optionally) the per-neuron
+  inhibitory gate.
 - ``"lif"``: the same head with one branch per neuron, i.e. a point-neuron LIF spiking head (the mask
   is all ones, so each neuron sees every input).
 - ``"mlp"``: :class:`MLPActionHead`, the OpenVLA-OFT-style parallel regression head used by starVLA.
@@ -18,12 +19,15 @@ output. Neural states can be carried from one call (prediction round) into the n
 
 from __future__ import annotations
 
-from typing import NamedTuple
+from typing import TYPE_CHECKING, NamedTuple
 
 import torch
 from torch import Tensor, nn
 
 from lerobot_dsvla.neurons.dhlif import DHLIFLayer, DHLIFState
+
+if TYPE_CHECKING:
+    from lerobot_dsvla.policies.dsvla.configuration_dsvla import DSVLAConfig
 
 __all__ = [
     "ACTION_HEAD_TYPES",
@@ -32,6 +36,7 @@ __all__ = [
     "HeadState",
     "MLPActionHead",
     "build_action_head",
+    "build_action_head_from_config",
 ]
 
 ACTION_HEAD_TYPES: tuple[str, ...] = ("dendritic", "lif", "mlp")
@@ -230,16 +235,18 @@ def build_action_head(
     hidden_size: int,
     num_layers: int,
     action_dim: int,
-    use_inhibitory_gate: bool,
-    surrogate_slope: float,
-    tbptt_steps: int,
-    mask_seed: int,
+    use_inhibitory_gate: bool = True,
+    surrogate_slope: float = 25.0,
+    tbptt_steps: int = 8,
+    mask_seed: int = 0,
+    num_branches: int = 2,
 ) -> nn.Module:
     """Build an action head by name.
 
     Args:
-        head_type: ``"dendritic"`` (2 branches per neuron), ``"lif"`` (1 branch: point neurons) or
-            ``"mlp"`` (OFT-style regression head; the spiking-only arguments are ignored).
+        head_type: ``"dendritic"`` (``num_branches`` branches per neuron), ``"lif"`` (1 branch: point
+            neurons, whatever ``num_branches`` says) or ``"mlp"`` (OFT-style regression head; the
+            spiking-only arguments are ignored).
         in_features: Input token width.
         hidden_size: Neurons per spiking layer.
         num_layers: Number of spiking layers.
@@ -248,21 +255,29 @@ def build_action_head(
         surrogate_slope: Fast-sigmoid surrogate slope.
         tbptt_steps: TBPTT window in internal steps.
         mask_seed: Seed of the dendritic masks.
+        num_branches: Dendritic branches per neuron of a ``"dendritic"`` head (at least 2): each
+            neuron's inputs are split into this many disjoint, near-equal subsets by a per-neuron
+            random permutation (:func:`~lerobot_dsvla.neurons.dhlif.complementary_branch_mask`).
 
     Returns:
         The head module.
 
     Raises:
-        ValueError: If ``head_type`` is unknown.
+        ValueError: If ``head_type`` is unknown, or a dendritic head gets fewer than 2 branches.
     """
     if head_type == "mlp":
         return MLPActionHead(in_features=in_features, action_dim=action_dim)
     if head_type in ("dendritic", "lif"):
+        if head_type == "dendritic" and num_branches < 2:
+            raise ValueError(
+                f"a dendritic head needs num_branches >= 2, got {num_branches}; use head_type='lif' "
+                "for point neurons"
+            )
         return DendriticSpikingHead(
             in_features=in_features,
             hidden_size=hidden_size,
             num_layers=num_layers,
-            num_branches=2 if head_type == "dendritic" else 1,
+            num_branches=num_branches if head_type == "dendritic" else 1,
             action_dim=action_dim,
             use_inhibitory_gate=use_inhibitory_gate,
             surrogate_slope=surrogate_slope,
@@ -270,3 +285,28 @@ def build_action_head(
             mask_seed=mask_seed,
         )
     raise ValueError(f"unknown head_type {head_type!r}; valid choices: {', '.join(ACTION_HEAD_TYPES)}")
+
+
+def build_action_head_from_config(config: DSVLAConfig) -> nn.Module:
+    """Build the action head a DS-VLA config describes (the one the policy and the cost tool use).
+
+    Args:
+        config: The policy config; its action feature gives ``action_dim``.
+
+    Returns:
+        The head module, from ``head_type``, ``query_dim``, ``head_hidden_size``, ``head_num_layers``,
+        ``head_num_branches``, ``use_inhibitory_gate``, ``surrogate_slope``, ``tbptt_steps`` and
+        ``mask_seed``.
+    """
+    return build_action_head(
+        head_type=config.head_type,
+        in_features=config.query_dim,
+        hidden_size=config.head_hidden_size,
+        num_layers=config.head_num_layers,
+        action_dim=config.action_dim,
+        use_inhibitory_gate=config.use_inhibitory_gate,
+        surrogate_slope=config.surrogate_slope,
+        tbptt_steps=config.tbptt_steps,
+        mask_seed=config.mask_seed,
+        num_branches=config.head_num_branches,
+    )
