@@ -41,3 +41,14 @@ def libero_assets() -> Path:
             f"holding {', '.join(required)})"
         )
     return LIBERO_ASSETS
+
+
+@pytest.fixture(scope="session")
+def backbone(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """A tiny random Qwen2.5-VL checkpoint with a locally built tokenizer, written once per session.
+
+    Tests only read it (a test that needs another architecture writes its own).
+    """
+    from lerobot_dsvla.tools.tiny_backbone import write_tiny_backbone
+
+    return write_tiny_backbone(tmp_path_factory.mktemp("tiny_vlm"))
