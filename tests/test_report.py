@@ -3,17 +3,21 @@
 from __future__ import annotations
 
 import csv
+import itertools
 import json
 import logging
+import math
+import re
 from pathlib import Path
 from typing import Any
 
 import pytest
 
 from lerobot_dsvla.analysis import report
-from lerobot_dsvla.analysis.dynamics import load_dynamics, plot_dynamics
+from lerobot_dsvla.analysis.dynamics import dynamics_figure, load_dynamics, plot_dynamics
 from lerobot_dsvla.analysis.metrics import action_variation, robustness, trajectory_stats
-from lerobot_dsvla.analysis.records import RecordsError, load_cells, select_episodes
+from lerobot_dsvla.analysis.records import RecordsError, level_order, load_cells, select_episodes
+from lerobot_dsvla.envs.perturbation import PERTURBATION_PRESETS
 
 PNG = b"\x89PNG\r\n\x1a\n"
 SUITES = ("libero_goal", "libero_object")
@@ -67,6 +71,7 @@ def _eval_info(suite: str, per_task: dict[int, list[bool]]) -> dict[str, Any]:
 
 
 def _cell_json(policy: str, level: str, suite: str, task_ids: list[int], shard=(0, 1), complete=True) -> dict:
+    """cell.json as the benchmark writes it, with the protocol that ran (here: the level's preset)."""
     return {
         "policy": policy,
         "policy_path": f"/ckpt/{policy}",
@@ -76,7 +81,9 @@ def _cell_json(policy: str, level: str, suite: str, task_ids: list[int], shard=(
         "task_ids": task_ids,
         "n_episodes_per_task": 5,
         "shard": list(shard),
-        "protocol": {},
+        "protocol": PERTURBATION_PRESETS[level].to_dict(),
+        "seed": 1000,
+        "batch_size": 1,
         "complete": complete,
         "wall_s": 1.0,
     }
@@ -101,6 +108,7 @@ def _episode(
         "suite": suite,
         "task_id": task_id,
         "level": "d1",
+        "protocol": PERTURBATION_PRESETS["d1"].to_dict(),
         "env_index": 0,
         "episode_key": seed,
         "seeded": seed is not None,
@@ -158,12 +166,48 @@ def build_bench(root: Path) -> Path:
     return root
 
 
+def wilson_by_hand(k: int, n: int) -> list[float]:
+    """Wilson 95% bounds in percent, written out from the textbook formula."""
+    z = 1.959963984540054
+    p = k / n
+    centre = (p + z * z / (2 * n)) / (1 + z * z / n)
+    half = z / (1 + z * z / n) * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n))
+    return [100 * max(0.0, centre - half), 100 * min(1.0, centre + half)]
+
+
+def exact_average_quantiles(counts: list[tuple[int, int]]) -> tuple[float, float]:
+    """2.5% / 97.5% quantiles (%) of the mean of independent Binomial(n, k/n)/n, by enumeration."""
+    dist = {0.0: 1.0}
+    for k, n in counts:
+        p = k / n
+        step = {i / n: math.comb(n, i) * p**i * (1 - p) ** (n - i) for i in range(n + 1)}
+        merged: dict[float, float] = {}
+        for a, pa in dist.items():
+            for b, pb in step.items():
+                merged[round(a + b, 9)] = merged.get(round(a + b, 9), 0.0) + pa * pb
+        dist = merged
+    values = sorted(dist)
+    cdf = list(itertools.accumulate(dist[v] for v in values))
+    lo = next(v for v, c in zip(values, cdf, strict=True) if c >= 0.025)
+    hi = next(v for v, c in zip(values, cdf, strict=True) if c >= 0.975 - 1e-12)
+    return 100 * lo / len(counts), 100 * hi / len(counts)
+
+
 def expected_summary() -> dict:
+    """The summary's original fields plus the Wilson intervals (the averages' bootstrap is tested apart)."""
     out: dict = {}
     for policy, by_level in SUCCESSES.items():
         out[policy] = {}
         for level, by_suite in by_level.items():
-            entry: dict = {s: {"success_rate": 10.0 * n, "n_episodes": 10} for s, n in by_suite.items()}
+            entry: dict = {
+                s: {
+                    "success_rate": 10.0 * n,
+                    "n_episodes": 10,
+                    "n_successes": n,
+                    "ci95": wilson_by_hand(n, 10),
+                }
+                for s, n in by_suite.items()
+            }
             entry["average"] = sum(10.0 * n for n in by_suite.values()) / 2
             out[policy][level] = entry
     return out
@@ -200,16 +244,44 @@ def test_load_cells_merges_shards_and_filters_episodes(bench):
 
 
 def test_success_table_and_summary(built, capsys):
-    assert json.loads((built / "summary.json").read_text()) == expected_summary()
+    summary = json.loads((built / "summary.json").read_text())
+    averages_ci = {}
+    for policy, by_level in summary.items():
+        if policy in ("comparisons", "protocols"):
+            continue
+        for level, entry in by_level.items():
+            averages_ci[(policy, level)] = entry.pop("average_ci95")
+            for suite in SUITES:
+                entry[suite]["ci95"] = pytest.approx(entry[suite]["ci95"], abs=1e-9)
+    policies = {k: v for k, v in summary.items() if k not in ("comparisons", "protocols")}
+    assert policies == expected_summary()
+    # The stratified bootstrap of (8/10 + 9/10) / 2 against the exact quantiles of its resampling
+    # distribution (Binomial(10, 0.8) / 10 + Binomial(10, 0.9) / 10) / 2, within one support step (5 points).
+    lo, hi = averages_ci[("dsvla", "d1")]
+    exact_lo, exact_hi = exact_average_quantiles([(8, 10), (9, 10)])
+    assert abs(lo - exact_lo) <= 5 + 1e-9 and abs(hi - exact_hi) <= 5 + 1e-9
     rows = {(r["policy"], r["level"]): r for r in _csv(built / "success.csv")}
     assert len(rows) == 8
     assert float(rows[("dsvla", "d1")]["libero_goal"]) == 80.0
+    assert float(rows[("dsvla", "d1")]["libero_goal_ci95_low"]) == pytest.approx(wilson_by_hand(8, 10)[0])
     assert float(rows[("dsvla", "d1")]["average"]) == 85.0
+    assert float(rows[("dsvla", "d1")]["average_ci95_low"]) == pytest.approx(lo)
     assert float(rows[("dsvla_ungated", "d3")]["average"]) == 5.0
-    assert list(rows[("dsvla", "none")]) == ["policy", "level", "libero_object", "libero_goal", "average"]
+    assert list(rows[("dsvla", "none")])[:6] == [
+        "policy", "level", "libero_object", "libero_object_ci95_low", "libero_object_ci95_high", "libero_object_n"
+    ]  # fmt: skip
     md = (built / "success.md").read_text()
-    assert "| dsvla | none | 100.0 | 90.0 | 95.00 |" in md
-    assert "| dsvla_ungated | d2 | 30.0 | 20.0 | 25.00 |" in md
+    w = wilson_by_hand(9, 10)
+    assert f"| dsvla | none | 100.0 [72.2, 100.0] | 90.0 [{w[0]:.1f}, {w[1]:.1f}] | 95.00 [" in md
+    assert "| dsvla_ungated | d2 | 30.0 [" in md
+
+
+def test_average_interval_is_reproducible(bench, built, tmp_path):
+    again = tmp_path / "again"
+    report.build_report([bench], again)
+    assert json.loads((again / "summary.json").read_text()) == json.loads(
+        (built / "summary.json").read_text()
+    )
 
 
 def test_robustness_numbers(built):
@@ -407,3 +479,255 @@ def test_ablation_pair_ignores_mlp_head_policies():
     cells = [cell("gated", True, "dendritic"), cell("ungated", False, "dendritic"), cell("mlp", True, "mlp")]
     assert detect_ablation(cells) == ("gated", "ungated")
     assert detect_ablation(cells[:1] + cells[2:]) is None
+
+
+# -- paired comparisons, protocol, folder hygiene ---------------------------------------------------
+
+
+def _comparison(summary: dict, kind: str, a: tuple[str, str], b: tuple[str, str], suite: str) -> dict:
+    (row,) = [
+        r
+        for r in summary["comparisons"]
+        if r["kind"] == kind
+        and (r["a"]["policy"], r["a"]["level"]) == a
+        and (r["b"]["policy"], r["b"]["level"]) == b
+        and r["suite"] == suite
+    ]
+    return row
+
+
+def test_paired_comparisons_by_hand(built):
+    summary = json.loads((built / "summary.json").read_text())
+    # none / libero_goal: dsvla succeeds on episodes 0-8, dsvla_ungated on 0-6 (task 0 = episodes 0-4,
+    # task 1 = 5-9): discordant pairs b = 2 (dsvla only), c = 0; exact McNemar p = 2 * C(2, 0) / 2^2.
+    r = _comparison(summary, "policies", ("dsvla", "none"), ("dsvla_ungated", "none"), "libero_goal")
+    assert r["paired"] and r["unpaired_reason"] is None and r["n_a"] == 10
+    assert r["discordant"] == [2, 0] and r["mcnemar_p"] == pytest.approx(0.5)
+    assert r["difference"] == pytest.approx(20.0)
+    # A resample's difference is (resampled "dsvla only" pairs) / 10 ~ Binomial(10, 0.2) / 10, whose
+    # 2.5% and 97.5% quantiles are 0 and 5 (cdf 0.107 at 0; 0.967 at 4, 0.994 at 5).
+    assert r["difference_ci95"] == [0.0, 50.0]
+    # 10 pairs: the test can detect a difference, but not a small one.
+    assert 50.0 < r["mdd80"] < 100.0
+    # dsvla clean (9/10) against d1 (8/10, sharded): one episode lost, none gained.
+    c = _comparison(summary, "clean_vs_level", ("dsvla", "none"), ("dsvla", "d1"), "libero_goal")
+    assert c["paired"] and c["discordant"] == [1, 0] and c["mcnemar_p"] == pytest.approx(1.0)
+    assert c["difference"] == pytest.approx(10.0)
+    assert c["retention"] == pytest.approx(100 * 8 / 9)
+    assert c["retention_ci95"][0] <= c["retention"] <= c["retention_ci95"][1] <= 100.0
+    avg = _comparison(summary, "clean_vs_level", ("dsvla", "none"), ("dsvla", "d1"), "average")
+    assert avg["paired"] and avg["n_a"] == 20 and avg["discordant"] == [2, 0]
+    assert avg["difference"] == pytest.approx(10.0)  # (95 - 85)
+    # Every pair of policies per level (1 pair x 4 levels) and each policy's clean vs 3 levels,
+    # each on 2 suites + the average.
+    assert len(summary["comparisons"]) == (4 + 2 * 3) * 3
+    rows = _csv(built / "comparisons.csv")
+    assert len(rows) == len(summary["comparisons"])
+    md = (built / "report.md").read_text()
+    assert "## Paired comparisons" in md and "## How many episodes" in md and "MDD80" in md
+    assert "| none | libero_goal | dsvla | dsvla_ungated | 10 | 90.0 | 70.0 | 20.0 [" in md
+
+
+def test_report_states_the_applied_protocol(built, bench):
+    summary = json.loads((built / "summary.json").read_text())
+    d2 = summary["protocols"]["d2"]
+    assert d2 == [
+        {
+            "protocol": PERTURBATION_PRESETS["d2"].to_dict(),
+            "source": "cell",
+            "policies": ["dsvla", "dsvla_ungated"],
+            "differs_from_preset": {},
+        }
+    ]
+    md = (built / "protocol.md").read_text()
+    assert (
+        "| d2 | dsvla, dsvla_ungated | 10-34 | 0.01 / 0.004 | [0.5, 0.0, 0.0] x 10 | close x 18 | 0 | cell | - |"
+        in md
+    )
+
+
+def _override_bench(root: Path, std_b: float = 0.05, seed_b: int = 0, seed: int | None = 1000) -> Path:
+    """Two policies at d2 on one suite; policy b ran with --env.perturb_translation_std=std_b."""
+    for policy, std in (("a", 0.05), ("b", std_b)):
+        protocol = PERTURBATION_PRESETS["d2"].replace(
+            translation_std=std, seed=seed_b if policy == "b" else 0
+        )
+        meta = {
+            **_cell_json("dsvla", "d2", "libero_goal", [0]),
+            "policy": policy,
+            "protocol": protocol.to_dict(),
+        }
+        if seed is None:
+            del meta["seed"]
+        _write_cell(
+            root / policy / "d2" / "libero_goal", meta, _eval_info("libero_goal", {0: [True, False, True]})
+        )
+    return root
+
+
+def test_override_run_reports_its_std(tmp_path):
+    out = tmp_path / "report"
+    report.build_report([_override_bench(tmp_path / "bench")], out)
+    summary = json.loads((out / "summary.json").read_text())
+    (entry,) = summary["protocols"]["d2"]
+    assert entry["protocol"]["translation_std"] == 0.05
+    assert entry["differs_from_preset"] == {"translation_std": {"ran": 0.05, "preset": 0.01}}
+    assert "| d2 | a, b | 10-34 | 0.05 / 0.004 |" in (out / "protocol.md").read_text()
+    assert "translation_std 0.05 (preset 0.01)" in (out / "report.md").read_text()
+    r = _comparison(summary, "policies", ("a", "d2"), ("b", "d2"), "libero_goal")
+    assert r["paired"] and r["discordant"] == [0, 0] and r["mcnemar_p"] == 1.0
+    assert r["mdd80"] is None  # 3 pairs: the exact test never reaches p <= 0.05
+
+
+@pytest.mark.parametrize(
+    ("changes", "reason"),
+    [
+        ({"std_b": 0.01}, r"protocol differs \(translation_std: 0\.05 in a/d2, 0\.01 in b/d2\)"),
+        ({"seed_b": 7}, r"perturbation_seed differs \(0 in a/d2, 7 in b/d2\)"),
+        ({"seed": None}, r"reset_seed is not recorded for a/d2"),
+    ],
+)
+def test_unpaired_runs_are_reported_as_unpaired(tmp_path, changes, reason):
+    out = tmp_path / "report"
+    report.build_report([_override_bench(tmp_path / "bench", **changes)], out)
+    summary = json.loads((out / "summary.json").read_text())
+    for suite in ("libero_goal", "average"):
+        r = _comparison(summary, "policies", ("a", "d2"), ("b", "d2"), suite)
+        assert not r["paired"] and r["mcnemar_p"] is None and r["discordant"] is None and r["mdd80"] is None
+        assert re.search(reason, r["unpaired_reason"]), r["unpaired_reason"]
+        assert r["n_a"] == r["n_b"] == 3 and r["difference"] == 0.0
+    assert "| no: episode" in (out / "comparisons.md").read_text()
+
+
+def test_different_tasks_are_not_paired(tmp_path):
+    for policy, tasks in (("a", {0: [True, True]}), ("b", {1: [True, False]})):
+        meta = {**_cell_json("dsvla", "none", "libero_goal", list(tasks)), "policy": policy}
+        _write_cell(tmp_path / policy / "none" / "libero_goal", meta, _eval_info("libero_goal", tasks))
+    summary = report.summary(load_cells([tmp_path]))
+    r = _comparison(summary, "policies", ("a", "none"), ("b", "none"), "libero_goal")
+    assert not r["paired"] and "different episodes: 2 only in a/none" in r["unpaired_reason"]
+
+
+def test_protocol_from_records_then_preset_with_warning(tmp_path, caplog):
+    folder = _one_cell(tmp_path, protocol=None)
+    custom = PERTURBATION_PRESETS["d1"].replace(start=16, length=8, gripper_steps=8).to_dict()
+    (folder / "episodes-x.jsonl").write_text(json.dumps({**EP_A, "protocol": custom}) + "\n")
+    (cell,) = load_cells([tmp_path])
+    assert (cell.protocol, cell.protocol_source, cell.window) == (custom, "records", (16, 24))
+    (folder / "episodes-x.jsonl").unlink()
+    with caplog.at_level(logging.WARNING):
+        (cell,) = load_cells([tmp_path])
+    assert cell.protocol_source == "preset" and cell.protocol == PERTURBATION_PRESETS["none"].to_dict()
+    assert "carry no perturbation protocol" in caplog.text
+
+
+def test_shards_with_different_protocols_are_refused(tmp_path):
+    for k, std in enumerate((0.01, 0.05)):
+        meta = _cell_json("dsvla", "d2", "libero_goal", [k], shard=(k, 2))
+        meta["protocol"] = PERTURBATION_PRESETS["d2"].replace(translation_std=std).to_dict()
+        _write_cell(tmp_path / f"s{k}", meta, _eval_info("libero_goal", {k: [True]}))
+    with pytest.raises(RecordsError, match="ran different perturbation protocols"):
+        load_cells([tmp_path])
+
+
+def test_suite_bars_one_suite_heights_and_intervals():
+    from lerobot_dsvla.analysis.plots import Rate, suite_bars_figure
+
+    def rate(k: int, n: int) -> Rate:
+        lo, hi = wilson_by_hand(k, n)
+        return Rate(100 * k / n, lo, hi)
+
+    table = {"a": {"none": {"libero_object": rate(4, 5)}, "d1": {"libero_object": rate(0, 5)}},
+             "b": {"none": {"libero_object": rate(5, 5)}}}  # fmt: skip
+    ax = suite_bars_figure(table).axes[0]
+    bars = [p for p in ax.patches if p.get_visible()]
+    assert [round(p.get_height(), 9) for p in bars] == [80.0, 0.0, 100.0]  # a/none, a/d1, b/none
+    assert all(p.get_width() > 0 for p in bars)
+    assert ax.get_ylim()[0] == 0 and ax.get_ylim()[1] >= 100
+    # Every bar is labelled, the 0% one included, and every bar has its Wilson error bar.
+    assert sorted(t.get_text() for t in ax.texts) == ["0", "100", "80"]
+    segments = [seg for coll in ax.collections for seg in coll.get_segments()]
+    spans = sorted((round(s[0][1], 6), round(s[1][1], 6)) for s in segments)
+    expected = sorted(
+        (round(lo, 6), round(hi, 6))
+        for lo, hi in (wilson_by_hand(4, 5), wilson_by_hand(0, 5), wilson_by_hand(5, 5))
+    )
+    assert spans == expected
+    assert spans[0] == (0.0, pytest.approx(43.448246, abs=1e-6))  # 0/5: the interval still shows
+
+
+def test_dynamics_plotted_against_recorded_steps_with_the_window():
+    recs = [{"steps": [0, 8, 16, 24, 32], "firing_rate": [[0.1, 0.2]] * 5},
+            {"steps": [0, 8, 16], "firing_rate": [[0.3, 0.4]] * 3}]  # fmt: skip
+    fig = dynamics_figure(recs, (10, 35))
+    (ax,) = fig.axes
+    line = ax.lines[0]
+    assert list(line.get_xdata()) == [0, 8, 16, 24, 32]
+    assert list(line.get_ydata()) == pytest.approx([0.2, 0.2, 0.2, 0.1, 0.1])  # mean where both have data
+    (span,) = ax.patches
+    assert (span.get_x(), span.get_x() + span.get_width()) == (10, 35)
+    with pytest.raises(RecordsError, match="5 steps but 4 firing_rate"):
+        dynamics_figure([{"steps": [0, 8, 16, 24, 32], "firing_rate": [[0.1]] * 4}], (0, 0))
+
+
+def test_report_dynamics_window_comes_from_the_cell(tmp_path):
+    folder = _one_cell(tmp_path, level="d2", protocol=PERTURBATION_PRESETS["d2"].replace(start=16).to_dict())
+    (folder / "dynamics-pid1.jsonl").write_text(
+        json.dumps({"steps": [0, 8, 16, 24], "firing_rate": [[0.1]] * 4})
+    )
+    (cell,) = load_cells([tmp_path])
+    assert cell.window == (16, 41)
+    out = tmp_path / "report"
+    report.build_report([tmp_path / "p"], out)
+    assert (out / "dynamics_dsvla_d2_libero_goal.png").read_bytes().startswith(PNG)
+    assert "steps 16-40" in (out / "report.md").read_text()
+
+
+def test_cell_folder_without_cell_json_warns_or_fails_when_strict(tmp_path, caplog):
+    _one_cell(tmp_path)
+    orphan = tmp_path / "p" / "d1" / "libero_goal"
+    orphan.mkdir(parents=True)
+    (orphan / "eval.log").write_text("Traceback ...\n")
+    with caplog.at_level(logging.WARNING):
+        assert len(load_cells([tmp_path])) == 1
+    assert f"{orphan} holds evaluation output (eval.log) but no cell.json" in caplog.text
+    with pytest.raises(RecordsError, match="no cell.json"):
+        load_cells([tmp_path], strict=True)
+    with pytest.raises(SystemExit):
+        report.main([str(tmp_path), "--output-dir", str(tmp_path / "out"), "--strict"])
+
+
+def test_rerun_into_a_used_folder_removes_only_report_files(bench, tmp_path):
+    out = tmp_path / "report"
+    out.mkdir()
+    (out / "report.md").write_text("old report")
+    (out / "trajectory_gone_d9.png").write_bytes(PNG)
+    (out / "dynamics_gone_d9_x.png").write_bytes(PNG)
+    (out / "notes.txt").write_text("mine")
+    report.build_report([bench], out)
+    assert not (out / "trajectory_gone_d9.png").exists() and not (out / "dynamics_gone_d9_x.png").exists()
+    assert (out / "notes.txt").read_text() == "mine"
+    assert (out / "report.md").read_text() != "old report"
+    # Without a report.md the folder is not known to be a report: patterned files stay.
+    other = tmp_path / "other"
+    other.mkdir()
+    (other / "trajectory_keep.png").write_bytes(PNG)
+    report.build_report([bench], other)
+    assert (other / "trajectory_keep.png").exists()
+
+
+def test_report_refuses_to_write_into_the_benchmark(bench):
+    with pytest.raises(RecordsError, match="holds benchmark cells"):
+        report.build_report([bench], bench)
+
+
+def test_reserved_policy_name(tmp_path):
+    meta = {**_cell_json("dsvla", "none", "libero_goal", [0]), "policy": "comparisons"}
+    _write_cell(tmp_path / "c" / "none" / "libero_goal", meta, _eval_info("libero_goal", {0: [True]}))
+    with pytest.raises(RecordsError, match="'comparisons' is reserved"):
+        report.build_report([tmp_path], tmp_path / "out")
+
+
+def test_level_order_puts_variants_after_their_level():
+    levels = ["d3", "d1_printed", "custom", "none", "d2", "d1"]
+    assert sorted(levels, key=level_order) == ["none", "d1", "d1_printed", "d2", "d3", "custom"]

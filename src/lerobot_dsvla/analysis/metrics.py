@@ -9,23 +9,60 @@ Conventions:
   suites the clean and the perturbed run have in common.
 - Trajectory statistics (Table 4) use successful episodes only and pool all suites of a
   (policy, level): horizon, |A| and |J| are means over episodes; Hz, loop and inference latency
-  pool all steps of those episodes (Hz = 1000 / mean loop ms).
+  pool all steps of those episodes.
+- Action frequency: Hz = 1000 / (mean loop ms over all steps), i.e. executed actions per second
+  of control-loop time (one action is executed per loop). The paper's Table 4 prints 6.56 Hz beside
+  a 151.2 ms loop, but 1000 / 151.2 = 6.61 Hz; the mean of per-step rates 1000 / loop_ms cannot
+  explain it either (by Jensen's inequality it is >= 6.61). 6.56 Hz corresponds to 152.4 ms per
+  action, i.e. time outside the measured loop was counted as well. We report 1000 / mean loop ms.
+- Intervals (:mod:`lerobot_dsvla.analysis.stats`): every success rate has a Wilson 95% interval;
+  a macro average has a stratified-bootstrap 95% interval (seed
+  :data:`~lerobot_dsvla.analysis.stats.DEFAULT_SEED`, reproducible).
+- Comparisons (:func:`comparisons`): for two runs on the same episodes, the difference of success
+  rates with a paired bootstrap interval, the exact McNemar p-value and the smallest difference the
+  test detects with 80% power at the observed discordance; for clean against a level also the
+  retention with its interval. Runs whose episodes cannot be shown to be the same are reported as
+  unpaired (independent-samples interval, no test), with the reason.
 """
 
 from __future__ import annotations
 
+import itertools
 from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 
-from lerobot_dsvla.analysis.records import Cell
+from lerobot_dsvla.analysis import stats
+from lerobot_dsvla.analysis.records import Cell, level_order, suite_order
+
+POLICY_PAIR_CHECKS: tuple[str, ...] = ("reset_seed", "init_state", "perturbation_seed", "protocol")
+"""Episode identity two policies must share at one level: same reset, initial state and perturbation."""
+
+CLEAN_PAIR_CHECKS: tuple[str, ...] = ("reset_seed", "init_state")
+"""Episode identity a clean and a perturbed run of one policy must share: same reset and initial state."""
 
 
 def success_rate(n_successes: int, n_episodes: int) -> float:
     """SR in percent; NaN for zero episodes."""
     return 100.0 * n_successes / n_episodes if n_episodes else float("nan")
+
+
+def success_interval(n_successes: int, n_episodes: int) -> tuple[float, float]:
+    """Wilson 95% interval of a success rate, in percent (NaN for zero episodes)."""
+    low, high = stats.wilson_interval(n_successes, n_episodes)
+    return (100.0 * low, 100.0 * high)
+
+
+def average_interval(counts: Iterable[tuple[int, int]]) -> tuple[float, float]:
+    """95% interval of the macro average over suites (stratified bootstrap), in percent.
+
+    Args:
+        counts: ``(n_successes, n_episodes)`` per suite.
+    """
+    low, high = stats.macro_average_interval(list(counts))
+    return (100.0 * low, 100.0 * high)
 
 
 def macro_average(rates: Iterable[float]) -> float:
@@ -131,3 +168,163 @@ def trajectory_stats(episodes: Iterable[Mapping[str, Any]]) -> TrajectoryStats:
         abs_a=_mean(a for a, _ in variations),
         abs_j=_mean(j for _, j in variations),
     )
+
+
+# -- paired comparisons ---------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class Comparison:
+    """Run A against run B on one suite (or the macro ``"average"`` over their common suites).
+
+    Rates and differences are in percent / percentage points; ``difference = sr_a - sr_b``.
+
+    Attributes:
+        kind: ``"policies"`` (two policies, one level) or ``"clean_vs_level"`` (one policy, A clean,
+            B perturbed, so the difference is the degradation).
+        a: ``(policy, level)`` of run A.
+        b: ``(policy, level)`` of run B.
+        suite: Suite name or ``"average"``.
+        paired: Whether every episode was matched; if not, ``unpaired_reason`` says why, the interval
+            treats the runs as independent and there is no test.
+        unpaired_reason: Why the episodes could not be paired, or None.
+        n_a: Episodes of A (the paired episodes when paired).
+        n_b: Episodes of B.
+        sr_a: Success rate of A (macro average for ``"average"``).
+        sr_b: Success rate of B.
+        difference: ``sr_a - sr_b``.
+        difference_ci95: Paired (or, unpaired, independent) bootstrap 95% interval of the difference.
+        discordant: ``(only A succeeded, only B succeeded)`` pairs; None when unpaired.
+        mcnemar_p: Exact McNemar p-value; None when unpaired.
+        mdd80: Smallest difference (points) the paired test detects with 80% power at these
+            sample sizes and the observed discordance; None when unpaired or not reachable.
+        retention: ``sr_b / sr_a`` (%) for ``"clean_vs_level"``; None otherwise or when sr_a is 0.
+        retention_ci95: Its paired bootstrap 95% interval; None likewise.
+    """
+
+    kind: str
+    a: tuple[str, str]
+    b: tuple[str, str]
+    suite: str
+    paired: bool
+    unpaired_reason: str | None
+    n_a: int
+    n_b: int
+    sr_a: float
+    sr_b: float
+    difference: float
+    difference_ci95: tuple[float, float]
+    discordant: tuple[int, int] | None
+    mcnemar_p: float | None
+    mdd80: float | None
+    retention: float | None
+    retention_ci95: tuple[float, float] | None
+
+    def to_dict(self) -> dict[str, Any]:
+        """JSON-ready dict (tuples as lists)."""
+        return {
+            "kind": self.kind,
+            "a": {"policy": self.a[0], "level": self.a[1]},
+            "b": {"policy": self.b[0], "level": self.b[1]},
+            "suite": self.suite,
+            "paired": self.paired,
+            "unpaired_reason": self.unpaired_reason,
+            "n_a": self.n_a,
+            "n_b": self.n_b,
+            "success_rate_a": self.sr_a,
+            "success_rate_b": self.sr_b,
+            "difference": self.difference,
+            "difference_ci95": list(self.difference_ci95),
+            "discordant": None if self.discordant is None else list(self.discordant),
+            "mcnemar_p": self.mcnemar_p,
+            "mdd80": self.mdd80,
+            "retention": self.retention,
+            "retention_ci95": None if self.retention_ci95 is None else list(self.retention_ci95),
+        }
+
+
+def _pct(x: tuple[float, float] | None) -> tuple[float, float] | None:
+    return None if x is None else (100.0 * x[0], 100.0 * x[1])
+
+
+def _compare(
+    kind: str, cells_a: Mapping[str, Cell], cells_b: Mapping[str, Cell], checks: Sequence[str]
+) -> list[Comparison]:
+    """Per common suite and on average: A (``cells_a``, by suite) against B."""
+    suites = sorted(set(cells_a) & set(cells_b), key=suite_order)
+    if not suites:
+        return []
+    first_a, first_b = cells_a[suites[0]], cells_b[suites[0]]
+    names = (f"{first_a.policy}/{first_a.level}", f"{first_b.policy}/{first_b.level}")
+    paired: dict[str, list[tuple[bool, bool]]] = {}
+    reasons: dict[str, str] = {}
+    for s in suites:
+        try:
+            joined = stats.pair_outcomes(cells_a[s].outcomes, cells_b[s].outcomes, checks, names)
+        except stats.PairingError as e:
+            reasons[s] = str(e)
+            continue
+        paired[s] = [(ok_a, ok_b) for _, ok_a, ok_b in joined]
+    out = []
+    for label, group in [*((s, [s]) for s in suites), ("average", suites)]:
+        counts_a = [(cells_a[s].n_successes, cells_a[s].n_episodes) for s in group]
+        counts_b = [(cells_b[s].n_successes, cells_b[s].n_episodes) for s in group]
+        bad = [s for s in group if s in reasons]
+        reason = (
+            None if not bad else (reasons[bad[0]] if label != "average" else f"{bad[0]}: {reasons[bad[0]]}")
+        )
+        if reason is None:
+            res = stats.paired_bootstrap([paired[s] for s in group])
+            b, c = res.discordant
+            mdd = stats.min_detectable_difference(res.n_pairs, (b + c) / res.n_pairs)
+            out.append(
+                Comparison(
+                    kind=kind, a=(first_a.policy, first_a.level), b=(first_b.policy, first_b.level),
+                    suite=label, paired=True, unpaired_reason=None, n_a=res.n_pairs, n_b=res.n_pairs,
+                    sr_a=100.0 * res.rate_a, sr_b=100.0 * res.rate_b, difference=100.0 * res.difference,
+                    difference_ci95=_pct(res.difference_ci), discordant=res.discordant,
+                    mcnemar_p=res.p_value, mdd80=None if mdd is None else 100.0 * mdd,
+                    retention=None if kind != "clean_vs_level" or res.ratio is None else 100.0 * res.ratio,
+                    retention_ci95=_pct(res.ratio_ci) if kind == "clean_vs_level" else None,
+                )
+            )  # fmt: skip
+            continue
+        sr_a = macro_average(100.0 * k / n for k, n in counts_a)
+        sr_b = macro_average(100.0 * k / n for k, n in counts_b)
+        out.append(
+            Comparison(
+                kind=kind, a=(first_a.policy, first_a.level), b=(first_b.policy, first_b.level),
+                suite=label, paired=False, unpaired_reason=reason, n_a=sum(n for _, n in counts_a),
+                n_b=sum(n for _, n in counts_b), sr_a=sr_a, sr_b=sr_b, difference=sr_a - sr_b,
+                difference_ci95=_pct(stats.unpaired_difference_interval(counts_a, counts_b)),
+                discordant=None, mcnemar_p=None, mdd80=None,
+                retention=retention(sr_b, sr_a) if kind == "clean_vs_level" else None, retention_ci95=None,
+            )
+        )  # fmt: skip
+    return out
+
+
+def comparisons(cells: Sequence[Cell]) -> list[Comparison]:
+    """Every pair of policies at each level they share, and each policy's clean run against each
+    of its perturbed levels; per common suite and on the macro average (see :class:`Comparison`).
+
+    Episodes are paired on ``(suite, task_id, episode index)`` and must agree on the identity
+    fields (:data:`POLICY_PAIR_CHECKS` between policies, :data:`CLEAN_PAIR_CHECKS` clean against
+    perturbed); otherwise the comparison is reported as unpaired with the reason.
+    """
+    by: dict[str, dict[str, dict[str, Cell]]] = {}
+    for c in cells:
+        by.setdefault(c.policy, {}).setdefault(c.level, {})[c.suite] = c
+    out: list[Comparison] = []
+    levels = sorted({c.level for c in cells}, key=level_order)
+    for level in levels:
+        policies = sorted(p for p in by if level in by[p])
+        for pa, pb in itertools.combinations(policies, 2):
+            out += _compare("policies", by[pa][level], by[pb][level], POLICY_PAIR_CHECKS)
+    for policy in sorted(by):
+        if "none" not in by[policy]:
+            continue
+        for level in sorted(by[policy], key=level_order):
+            if level != "none":
+                out += _compare("clean_vs_level", by[policy]["none"], by[policy][level], CLEAN_PAIR_CHECKS)
+    return out

@@ -1,7 +1,8 @@
 """Report figures (matplotlib, Agg canvas, PNG). Only analysis code imports this module.
 
-Each function returns the written path, or None after logging why the plot was skipped (missing
-data never raises). Figures use matplotlib's object API with an Agg canvas, so no global backend is
+Each ``*_figure`` function builds and returns the figure (so its plotted data can be read back
+from the Axes), or None after logging why the plot was skipped (missing data never raises); each
+``plot_*`` function writes that figure as a PNG and returns the path, or None. Figures use matplotlib's object API with an Agg canvas, so no global backend is
 switched and nothing opens a window.
 """
 
@@ -11,7 +12,7 @@ import logging
 import math
 from collections.abc import Mapping, Sequence
 from pathlib import Path
-from typing import Any
+from typing import Any, NamedTuple
 
 import numpy as np
 from matplotlib.backends.backend_agg import FigureCanvasAgg
@@ -41,12 +42,31 @@ def _finite(x: float | None) -> bool:
     return x is not None and not math.isnan(x)
 
 
-def plot_success_vs_difficulty(averages: Mapping[str, Mapping[str, float]], path: Path) -> Path | None:
-    """One line per policy: average SR (%) over the levels none, d1, d2, d3 (Fig. 5).
+class Rate(NamedTuple):
+    """A success rate (%) and its 95% interval (%); every success plot draws the interval."""
+
+    value: float
+    low: float
+    high: float
+
+
+def _yerr(rates: Sequence[Rate | None]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Values, and lower / upper error-bar lengths (NaN where there is no rate)."""
+    v = np.array([r.value if r is not None else np.nan for r in rates], dtype=np.float64)
+    lo = np.array([r.low if r is not None else np.nan for r in rates], dtype=np.float64)
+    hi = np.array([r.high if r is not None else np.nan for r in rates], dtype=np.float64)
+    return v, np.clip(v - lo, 0, None), np.clip(hi - v, 0, None)
+
+
+def success_vs_difficulty_figure(averages: Mapping[str, Mapping[str, Rate]]) -> Figure | None:
+    """One line per policy: average SR (%) with its 95% interval over the levels (Fig. 5).
 
     Args:
-        averages: ``{policy: {level: average SR}}``.
-        path: PNG to write.
+        averages: ``{policy: {level: Rate}}``.
+
+    Returns:
+        The figure (one Axes: one line and one error-bar set per policy), or None with fewer than
+        two levels.
     """
     levels = sorted({lv for by_level in averages.values() for lv in by_level}, key=level_order)
     if not averages or len(levels) < 2:
@@ -56,8 +76,8 @@ def plot_success_vs_difficulty(averages: Mapping[str, Mapping[str, float]], path
     ax = fig.subplots()
     x = np.arange(len(levels))
     for policy, by_level in sorted(averages.items()):
-        y = [by_level.get(lv, float("nan")) for lv in levels]
-        ax.plot(x, y, marker="o", label=policy)
+        y, lo, hi = _yerr([by_level.get(lv) for lv in levels])
+        ax.errorbar(x, y, yerr=np.vstack([lo, hi]), marker="o", capsize=3, label=policy)
         for xi, yi in zip(x, y, strict=True):
             if _finite(yi):
                 ax.annotate(
@@ -65,19 +85,30 @@ def plot_success_vs_difficulty(averages: Mapping[str, Mapping[str, float]], path
                 )
     ax.set_xticks(x, [lv.upper() if lv != "none" else "clean" for lv in levels])
     ax.set_xlabel("perturbation difficulty")
-    ax.set_ylabel("average success rate (%)")
+    ax.set_ylabel("average success rate (%), 95% interval")
     ax.set_ylim(0, 105)
     ax.grid(alpha=0.3)
     ax.legend()
-    return _save(fig, path)
+    return fig
 
 
-def plot_suite_bars(table: Mapping[str, Mapping[str, Mapping[str, float]]], path: Path) -> Path | None:
-    """Grouped bars: per suite, one bar per (policy, level).
+def plot_success_vs_difficulty(averages: Mapping[str, Mapping[str, Rate]], path: Path) -> Path | None:
+    """Write :func:`success_vs_difficulty_figure` to ``path`` (PNG); None when skipped."""
+    fig = success_vs_difficulty_figure(averages)
+    return None if fig is None else _save(fig, path)
+
+
+def suite_bars_figure(table: Mapping[str, Mapping[str, Mapping[str, Rate]]]) -> Figure | None:
+    """Grouped bars: per suite, one bar per (policy, level), with 95% error bars.
+
+    Every bar carries its value as text, so a 0% bar (zero height) still reads "0"; a missing
+    (policy, level, suite) has no bar and no text.
 
     Args:
-        table: ``{policy: {level: {suite: SR}}}``.
-        path: PNG to write.
+        table: ``{policy: {level: {suite: Rate}}}``.
+
+    Returns:
+        The figure (one Axes; bars in series order, suites within a series), or None without rates.
     """
     series = [
         (f"{p} / {lv}", rates)
@@ -93,39 +124,55 @@ def plot_suite_bars(table: Mapping[str, Mapping[str, Mapping[str, float]]], path
     x = np.arange(len(suites))
     width = 0.8 / len(series)
     for i, (label, rates) in enumerate(series):
-        ax.bar(x - 0.4 + width * (i + 0.5), [rates.get(s, np.nan) for s in suites], width, label=label)
+        pos = x - 0.4 + width * (i + 0.5)
+        y, lo, hi = _yerr([rates.get(s) for s in suites])
+        bars = ax.bar(pos, np.nan_to_num(y), width, label=label)
+        ax.errorbar(pos, y, yerr=np.vstack([lo, hi]), fmt="none", ecolor="black", elinewidth=0.8, capsize=2)
+        for xi, yi, bar in zip(pos, y, bars, strict=True):
+            if _finite(yi):
+                ax.text(xi, yi + 1, f"{yi:.0f}", ha="center", va="bottom", fontsize=6)
+            else:
+                bar.set_visible(False)
     ax.set_xticks(x, suites)
-    ax.set_ylabel("success rate (%)")
-    ax.set_ylim(0, 105)
+    ax.set_ylabel("success rate (%), 95% Wilson interval")
+    ax.set_ylim(0, 110)
     ax.grid(axis="y", alpha=0.3)
-    ax.legend(fontsize=7, ncol=max(1, len(series) // 8 + 1))
-    return _save(fig, path)
+    ax.legend(fontsize=7, ncol=max(1, len(series) // 8 + 1), loc="upper left", bbox_to_anchor=(1.0, 1.0))
+    return fig
 
 
-def plot_ablation(
-    gated: Mapping[str, Mapping[str, float]],
-    ungated: Mapping[str, Mapping[str, float]],
+def plot_suite_bars(table: Mapping[str, Mapping[str, Mapping[str, Rate]]], path: Path) -> Path | None:
+    """Write :func:`suite_bars_figure` to ``path`` (PNG); None when skipped."""
+    fig = suite_bars_figure(table)
+    return None if fig is None else _save(fig, path)
+
+
+def ablation_figure(
+    gated: Mapping[str, Mapping[str, Rate]],
+    ungated: Mapping[str, Mapping[str, Rate]],
+    averages: tuple[Mapping[str, Rate], Mapping[str, Rate]],
     perturbed_level: str,
-    path: Path,
     names: tuple[str, str] = ("gated", "ungated"),
-) -> Path | None:
-    """Gated vs ungated SR on clean and perturbed runs, per suite and on average (Fig. 6).
+) -> Figure | None:
+    """Gated vs ungated SR on clean and perturbed runs, per suite and on average (Fig. 6), with 95%
+    error bars.
 
     Args:
-        gated: ``{level: {suite: SR}}`` of the gated policy (levels ``"none"`` and ``perturbed_level``).
+        gated: ``{level: {suite: Rate}}`` of the gated policy (levels ``"none"`` and ``perturbed_level``).
         ungated: The same for the ungated policy.
+        averages: ``({level: Rate}, {level: Rate})``: the macro averages over the common suites of
+            the gated and the ungated policy.
         perturbed_level: Which perturbed level to show.
-        path: PNG to write.
         names: Legend names of the two policies.
     """
     bars = [
-        (f"{names[0]} clean", gated.get("none", {})),
-        (f"{names[1]} clean", ungated.get("none", {})),
-        (f"{names[0]} {perturbed_level}", gated.get(perturbed_level, {})),
-        (f"{names[1]} {perturbed_level}", ungated.get(perturbed_level, {})),
+        (f"{names[0]} clean", gated.get("none", {}), averages[0].get("none")),
+        (f"{names[1]} clean", ungated.get("none", {}), averages[1].get("none")),
+        (f"{names[0]} {perturbed_level}", gated.get(perturbed_level, {}), averages[0].get(perturbed_level)),
+        (f"{names[1]} {perturbed_level}", ungated.get(perturbed_level, {}), averages[1].get(perturbed_level)),
     ]
-    bars = [(label, rates) for label, rates in bars if rates]
-    suites = sorted(set.intersection(*(set(r) for _, r in bars)), key=suite_order) if bars else []
+    bars = [b for b in bars if b[1]]
+    suites = sorted(set.intersection(*(set(r) for _, r, _ in bars)), key=suite_order) if bars else []
     if len(bars) < 2 or not suites:
         logger.info("ablation: gated and ungated results on common suites are missing; plot skipped.")
         return None
@@ -135,21 +182,40 @@ def plot_ablation(
     x = np.arange(len(groups))
     width = 0.8 / len(bars)
     colours = ["tab:blue", "tab:orange", "tab:cyan", "tab:red"]
-    for i, (label, rates) in enumerate(bars):
-        values = [rates[s] for s in suites]
-        values.append(float(np.mean(values)))
+    for i, (label, rates, average) in enumerate(bars):
+        y, lo, hi = _yerr([*(rates[s] for s in suites), average])
         pos = x - 0.4 + width * (i + 0.5)
         ax.bar(
-            pos, values, width, label=label, color=colours[i % len(colours)], hatch="//" if i >= 2 else None
+            pos,
+            np.nan_to_num(y),
+            width,
+            label=label,
+            color=colours[i % len(colours)],
+            hatch="//" if i >= 2 else None,
         )
-        for xi, v in zip(pos, values, strict=True):
-            ax.text(xi, v + 1, f"{v:.1f}", ha="center", fontsize=6, rotation=90)
+        ax.errorbar(pos, y, yerr=np.vstack([lo, hi]), fmt="none", ecolor="black", elinewidth=0.8, capsize=2)
+        for xi, v in zip(pos, y, strict=True):
+            if _finite(v):
+                ax.text(xi, v + 1, f"{v:.1f}", ha="center", fontsize=6, rotation=90)
     ax.set_xticks(x, groups)
-    ax.set_ylabel("success rate (%)")
+    ax.set_ylabel("success rate (%), 95% interval")
     ax.set_ylim(0, 115)
     ax.grid(axis="y", alpha=0.3)
     ax.legend(fontsize=8)
-    return _save(fig, path)
+    return fig
+
+
+def plot_ablation(
+    gated: Mapping[str, Mapping[str, Rate]],
+    ungated: Mapping[str, Mapping[str, Rate]],
+    averages: tuple[Mapping[str, Rate], Mapping[str, Rate]],
+    perturbed_level: str,
+    path: Path,
+    names: tuple[str, str] = ("gated", "ungated"),
+) -> Path | None:
+    """Write :func:`ablation_figure` to ``path`` (PNG); None when skipped."""
+    fig = ablation_figure(gated, ungated, averages, perturbed_level, names)
+    return None if fig is None else _save(fig, path)
 
 
 def _positions(ep: Mapping[str, Any]) -> np.ndarray | None:
