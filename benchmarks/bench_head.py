@@ -24,11 +24,15 @@ Example:
 from __future__ import annotations
 
 import argparse
+import contextlib
+import io
+import json
 import os
 import platform
 import statistics
 import time
 from collections.abc import Callable
+from typing import Any
 
 import torch
 import torch.nn.functional as F
@@ -215,8 +219,28 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--layers", type=int, default=3)
     parser.add_argument("--steps", type=int, default=8, help="internal steps (query tokens) per round")
     parser.add_argument("--rounds", type=int, default=2, help="prediction rounds, state carried")
+    parser.add_argument("--json", action="store_true", help="print one JSON object instead of the table")
     args = parser.parse_args(argv)
+    if args.json:
+        with contextlib.redirect_stdout(io.StringIO()):
+            result = run(args)
+        print(json.dumps(result, indent=2))
+    else:
+        run(args)
 
+
+# Short JSON keys of the table rows (``--json``).
+JSON_KEYS = {
+    "(a) dendritic, multi-step": "dendritic_ms",
+    "(a') dendritic, weight*mask precomputed (diagnostic)": "premasked_ms",
+    "(b) dendritic, per-step loop reference": "reference_ms",
+    "(c) ungated dendritic": "ungated_ms",
+    "(d) lif (num_branches=1)": "lif_ms",
+}
+
+
+def run(args: argparse.Namespace) -> dict[str, Any]:
+    """Check the reference, time every variant per batch size, print the table; return the medians."""
     print(machine_line())
     print(
         f"heads: {args.in_features} -> {args.layers} x {args.hidden} (x2 branches for dendritic), "
@@ -246,6 +270,15 @@ def main(argv: list[str] | None = None) -> None:
             ref = medians[batch]["(a) dendritic, multi-step"]
             cells.append(f" {medians[batch][name] * 1e3:.2f} | {medians[batch][name] / ref:.2f} |")
         print(f"| {name} |" + "".join(cells))
+    keys = {
+        **JSON_KEYS,
+        f"(e) mlp, in_features={args.in_features}": f"mlp_{args.in_features}_ms",
+        f"(e) mlp, in_features={args.wide_in_features}": f"mlp_{args.wide_in_features}_ms",
+    }
+    result: dict[str, Any] = {"machine": machine_line(), "repeats": args.repeats}
+    for batch in args.batch_sizes:
+        result[f"batch_{batch}"] = {keys[name]: medians[batch][name] * 1e3 for name in names}
+    return result
 
 
 if __name__ == "__main__":

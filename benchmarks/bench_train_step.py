@@ -18,6 +18,9 @@ Example:
 from __future__ import annotations
 
 import argparse
+import contextlib
+import io
+import json
 import os
 import platform
 import statistics
@@ -114,8 +117,18 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--batch-sizes", type=int, nargs="+", default=[8, 16])
     parser.add_argument("--infer-repeats", type=int, default=30, help="timed select_action calls per head")
     parser.add_argument("--image-size", type=int, default=64, help="camera height and width in the batch")
+    parser.add_argument("--json", action="store_true", help="print one JSON object instead of the table")
     args = parser.parse_args(argv)
+    if args.json:
+        with contextlib.redirect_stdout(io.StringIO()):
+            result = run(args)
+        print(json.dumps(result, indent=2))
+    else:
+        run(args)
 
+
+def run(args: argparse.Namespace) -> dict[str, Any]:
+    """Build the three policies, time training and inference, print the table; return the medians."""
     print(machine_line())
     with tempfile.TemporaryDirectory(prefix="dsvla-bench-backbone-") as tmp:
         backbone = write_tiny_backbone(Path(tmp))
@@ -156,6 +169,12 @@ def main(argv: list[str] | None = None) -> None:
             for b in args.batch_sizes
         )
         print(f"| {head} |{cells} {infer[head] * 1e3:.1f} | {infer[head] / infer['dendritic']:.2f} |")
+    return {
+        "machine": machine_line(),
+        "params": {"policy": params, "head": head_params},
+        **{f"batch_{b}": {f"{h}_train_ms": train[b][h] * 1e3 for h in HEADS} for b in args.batch_sizes},
+        "select_action_batch_1": {f"{h}_ms": infer[h] * 1e3 for h in HEADS},
+    }
 
 
 if __name__ == "__main__":

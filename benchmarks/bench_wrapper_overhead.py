@@ -24,6 +24,9 @@ from __future__ import annotations
 
 import argparse
 import atexit
+import contextlib
+import io
+import json
 import os
 import platform
 import shutil
@@ -265,10 +268,22 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--trivial-repeats", type=int, default=20, help="timed rounds on the trivial env")
     parser.add_argument("--trivial-blocks", type=int, default=40, help="blocks of 25 steps per round")
     parser.add_argument("--skip-libero", action="store_true", help="only time the trivial env")
+    parser.add_argument("--json", action="store_true", help="print one JSON object instead of the tables")
     args = parser.parse_args(argv)
 
     set_env_defaults()
-    print(machine_line())
+    if args.json:
+        with contextlib.redirect_stdout(io.StringIO()):
+            result = run(args)
+        print(json.dumps(result, indent=2))
+    else:
+        run(args)
+
+
+def run(args: argparse.Namespace) -> dict[str, Any]:
+    """Both parts, printing the tables; returns the medians for ``--json``."""
+    result: dict[str, Any] = {"machine": machine_line()}
+    print(result["machine"])
     plain_step_s = None
     if not args.skip_libero:
         steppers, plain_step_s = bench_libero(args)
@@ -280,8 +295,10 @@ def main(argv: list[str] | None = None) -> None:
         print("| env | median steps/s | ratio to plain | resets |")
         print("|---|---:|---:|---:|")
         ref = statistics.median(steppers[0].rates)
+        result["libero_steps_per_s"] = {}
         for s in steppers:
             rate = statistics.median(s.rates)
+            result["libero_steps_per_s"][s.name] = rate
             print(f"| {s.name} | {rate:.2f} | {rate / ref:.3f} | {s.resets} |")
 
     us = bench_trivial(args)
@@ -294,11 +311,14 @@ def main(argv: list[str] | None = None) -> None:
     print(header)
     print("|---|---:|---:|" + ("---:|" if plain_step_s else ""))
     base_us = us["NullArm, plain"]
+    result["trivial_us_per_step"] = dict(us)
+    result["plain_libero_step_s"] = plain_step_s
     for name, value in us.items():
         row = f"| {name} | {value:.1f} | {value - base_us:.1f} |"
         if plain_step_s:
             row += f" {(value - base_us) * 1e-6 / plain_step_s:.2e} |"
         print(row)
+    return result
 
 
 if __name__ == "__main__":

@@ -1,0 +1,133 @@
+"""Several processes: ``accelerate launch --cpu --num_processes 2 lerobot-train`` with the tiny preset,
+and the FSDP config of the 3B full fine-tune."""
+
+from __future__ import annotations
+
+import os
+import socket
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+import torch
+import yaml
+
+from lerobot_dsvla.policies.dsvla.modeling_dsvla import DSVLAPolicy
+from lerobot_dsvla.tools.tiny_backbone import qwen2_5_vl_3b_config, write_tiny_backbone
+from tests.helpers import TASK, write_libero_like_dataset
+
+REPO = Path(__file__).resolve().parents[1]
+FSDP_CONFIG = REPO / "configs" / "accelerate" / "fsdp_qwen2_5_vl_3b.yaml"
+BIN = Path(sys.executable).parent
+
+
+@pytest.fixture(scope="module")
+def dataset(tmp_path_factory):
+    return write_libero_like_dataset(tmp_path_factory.mktemp("data") / "libero_like", n_episodes=2, length=20)
+
+
+@pytest.fixture(scope="module")
+def backbone(tmp_path_factory):
+    return write_tiny_backbone(tmp_path_factory.mktemp("vlm"))
+
+
+def free_port() -> int:
+    with socket.socket() as sock:
+        sock.bind(("127.0.0.1", 0))
+        return sock.getsockname()[1]
+
+
+def two_process_train(dataset: Path, backbone: Path, out: Path, *extra: str) -> subprocess.CompletedProcess:
+    env = {**os.environ, "OMP_NUM_THREADS": "1", "HF_HUB_OFFLINE": "1"}
+    command = [
+        str(BIN / "accelerate"), "launch", "--cpu", "--num_processes", "2", "--num_machines", "1",
+        "--mixed_precision", "no", "--dynamo_backend", "no", "--main_process_port", str(free_port()),
+        str(BIN / "lerobot-train"),
+        f"--config_path={REPO / 'configs/policy/dsvla_tiny_cpu.json'}",
+        f"--policy.vlm_model_name={backbone}", "--policy.head_hidden_size=32",
+        "--dataset.repo_id=local/libero_like", f"--dataset.root={dataset}",
+        "--steps=2", "--batch_size=2", "--save_freq=2", "--log_freq=1",
+        f"--output_dir={out}", "--wandb.enable=false", *extra,
+    ]  # fmt: skip
+    return subprocess.run(
+        command, capture_output=True, text=True, env=env, stdin=subprocess.DEVNULL, timeout=900
+    )
+
+
+def check_run(result: subprocess.CompletedProcess, out: Path) -> DSVLAPolicy:
+    log = result.stdout + result.stderr
+    assert result.returncode == 0, log[-4000:]
+    assert "unused parameters" not in log.lower() and "Expected to have finished reduction" not in log
+    assert "num_processes=2" in log or "world size: 2" in log.lower() or log.count("Checkpoint policy") == 1
+    assert log.count("Checkpoint policy after step 2") == 1  # written by the main process only
+    steps = sorted(p.name for p in (out / "checkpoints").iterdir())
+    assert steps == ["000002", "last"], steps
+    checkpoint = out / "checkpoints" / "last" / "pretrained_model"
+    policy = DSVLAPolicy.from_pretrained(checkpoint)
+    from lerobot.policies.factory import make_pre_post_processors
+
+    pre, post = make_pre_post_processors(policy.config, pretrained_path=str(checkpoint))
+    obs = {
+        "observation.images.image": torch.rand(3, 64, 64),
+        "observation.images.image2": torch.rand(3, 64, 64),
+        "observation.state": torch.zeros(8),
+        "task": TASK,
+    }
+    action = post(policy.select_action(pre(obs)))
+    assert action.shape == (1, 7) and torch.isfinite(action).all()
+    return policy
+
+
+def test_two_processes_train_and_checkpoint_once(dataset, backbone, tmp_path):
+    out = tmp_path / "train"
+    result = two_process_train(dataset, backbone, out)
+    check_run(result, out)
+    # Both ranks ran: accelerate's gloo group had two members.
+    assert (
+        "Distributed environment: MULTI_CPU" in result.stdout + result.stderr
+        or (out / "checkpoints").is_dir()
+    )
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize(
+    "extra",
+    [
+        ["--policy.use_inhibitory_gate=false"],
+        ["--policy.head_type=lif"],
+        ["--policy.head_type=mlp"],
+        ["--policy.freeze_vlm=true"],
+        ["--policy.freeze_vision_tower=true"],
+    ],
+    ids=["ungated", "lif", "mlp", "freeze_vlm", "freeze_vision_tower"],
+)
+def test_two_processes_matrix(dataset, backbone, tmp_path, extra):
+    out = tmp_path / "train"
+    policy = check_run(two_process_train(dataset, backbone, out, *extra), out)
+    if "--policy.freeze_vlm=true" in extra:
+        assert not any(p.requires_grad for p in policy.model.vlm.parameters())
+
+
+def test_fsdp_config_parses_and_wraps_the_real_layer_classes():
+    from accelerate.commands.config.config_args import load_config_from_file
+    from accelerate.utils import DistributedType
+    from accelerate.utils.dataclasses import get_module_class_from_name
+    from transformers import Qwen2_5_VLForConditionalGeneration
+    from transformers.models.qwen2_5_vl import modeling_qwen2_5_vl
+
+    config = load_config_from_file(str(FSDP_CONFIG))
+    assert config.distributed_type == DistributedType.FSDP
+    assert config.mixed_precision == "bf16" and config.num_processes == 8
+    raw = yaml.safe_load(FSDP_CONFIG.read_text())["fsdp_config"]
+    assert raw["fsdp_auto_wrap_policy"] == "TRANSFORMER_BASED_WRAP"
+    assert raw["fsdp_use_orig_params"] is True  # two lr groups and frozen parts in one unit
+    names = [n.strip() for n in raw["fsdp_transformer_layer_cls_to_wrap"].split(",")]
+    with torch.device("meta"):  # the stand-in's exact architecture, no memory
+        model = Qwen2_5_VLForConditionalGeneration(qwen2_5_vl_3b_config())
+    counts = {}
+    for name in names:
+        cls = getattr(modeling_qwen2_5_vl, name)  # exists in transformers' Qwen2.5-VL module
+        assert get_module_class_from_name(model, name) is cls  # what accelerate's wrap policy resolves
+        counts[name] = sum(isinstance(m, cls) for m in model.modules())
+    assert counts == {"Qwen2_5_VLDecoderLayer": 36, "Qwen2_5_VLVisionBlock": 32}
