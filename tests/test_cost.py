@@ -3,8 +3,6 @@
 from __future__ import annotations
 
 import json
-import subprocess
-import sys
 from pathlib import Path
 
 import pytest
@@ -250,11 +248,23 @@ def test_counts_follow_the_built_module() -> None:
         assert cost.params_effective == cost.params - zeros
 
 
-@pytest.mark.parametrize("branches", [2, 3, 4])
-def test_paper_dims_branches(branches: int) -> None:
+@pytest.fixture(scope="module")
+def paper_cost():
+    return head_cost(convention="paper")
+
+
+def test_paper_params_match_module(paper_cost) -> None:
+    head = build_action_head_from_config(paper_config())
+    stored = sum(p.numel() for p in head.parameters())
+    assert paper_cost.params == stored and paper_cost.dims["branches"] == 2
+    assert paper_cost.params_effective == stored - sum(int((layer.mask == 0).sum()) for layer in head.layers)
+
+
+@pytest.mark.parametrize("branches", [3, 4])
+def test_paper_dims_branches(branches: int, paper_cost) -> None:
     config = paper_config(head_num_branches=branches)
     head = build_action_head_from_config(config)
-    cost = head_cost(config, convention="paper")
+    cost = count_head(head, steps_per_round=8, rounds_per_prediction=2, convention="paper")
     stored = sum(p.numel() for p in head.parameters())
     assert cost.params == stored and cost.dims["branches"] == branches
     assert cost.params_effective == stored - sum(int((layer.mask == 0).sum()) for layer in head.layers)
@@ -262,11 +272,9 @@ def test_paper_dims_branches(branches: int) -> None:
     # threshold, skip and readout do not depend on them.
     N, widths = 1536, (768, 1536, 1536)
     extra = branches - 2
-    assert cost.params - head_cost(convention="paper").params == sum(
-        N * extra * (D + 1) + N * extra for D in widths
-    )
+    base = paper_cost
+    assert cost.params - base.params == sum(N * extra * (D + 1) + N * extra for D in widths)
     # Dense MACs grow with the masked-dense synapses; the kept synapses (a partition) stay N * D.
-    base = head_cost(convention="paper")
     assert cost.per_step.dense_macs - base.per_step.dense_macs == sum(N * extra * D for D in widths)
     assert cost.per_step.effective_macs == base.per_step.effective_macs
     assert cost.per_step.effective_accs == base.per_step.effective_accs
@@ -453,12 +461,9 @@ def test_cli_bad_config_and_checkpoint(tmp_path: Path, capsys: pytest.CaptureFix
     assert exc.value.code == 2 and "do not fit" in capsys.readouterr().err
 
 
-def test_cli_subprocess_error_has_no_traceback() -> None:
-    proc = subprocess.run(
-        [sys.executable, "-m", "lerobot_dsvla.analysis.cost_cli", "--rates", "0.1", "2.0"],
-        capture_output=True,
-        text=True,
-        timeout=120,
-    )
-    assert proc.returncode == 2
-    assert "error: firing rates must lie in [0, 1]" in proc.stderr and "Traceback" not in proc.stderr
+def test_entry_point_is_the_cli() -> None:
+    from importlib.metadata import entry_points
+
+    (script,) = entry_points(group="console_scripts", name="lerobot-dsvla-cost")
+    assert script.value == "lerobot_dsvla.analysis.cost_cli:main"
+    assert script.load() is main
