@@ -11,7 +11,8 @@ import numpy as np
 import pytest
 
 from lerobot_dsvla.envs import ActionPerturbationWrapper, PerturbationProtocol
-from lerobot_dsvla.envs.configs import PAPER_HORIZONS, LiberoPerturbedEnvConfig
+from lerobot_dsvla.envs.configs import PAPER_HORIZONS, LiberoPerturbedEnvConfig, PerturbationConfigError
+from lerobot_dsvla.envs.perturbation import PERTURBATION_LEVELS, PERTURBATION_PRESETS
 
 pytestmark = pytest.mark.libero
 
@@ -33,7 +34,7 @@ def test_one_task_per_suite_resets_and_steps_under_every_level(suite, libero_ass
         assert vec_env.call("_max_episode_steps")[0] == PAPER_HORIZONS[suite]
         sub_env = vec_env.envs[0]
         inner = sub_env.get_wrapper_attr("env")  # below the perturbation wrapper
-        for level in ("none", "d1", "d2", "d3"):
+        for level in PERTURBATION_LEVELS:
             protocol = PerturbationProtocol.from_level(level)
             env = (
                 ActionPerturbationWrapper(inner, protocol, horizon=PAPER_HORIZONS[suite])
@@ -64,11 +65,48 @@ def test_one_task_per_suite_resets_and_steps_under_every_level(suite, libero_ass
         vec_env.close()
 
 
-def test_window_past_horizon_and_unknown_level_fail_before_any_simulation():
-    with pytest.raises(ValueError, match="past the episode horizon"):
-        LiberoPerturbedEnvConfig(task="libero_object", perturb="d3", episode_length=30)
-    with pytest.raises(ValueError, match="Unknown perturbation level"):
-        LiberoPerturbedEnvConfig(task="libero_object", perturb="d9")
+@pytest.mark.parametrize(
+    ("fields", "message"),
+    [
+        (
+            {"perturb": "d3", "episode_length": 30},
+            "--env.perturb=d3 on libero_object: The perturbation window [10, 45)",
+        ),
+        (
+            {"perturb": "d9"},
+            "unknown perturbation level --env.perturb=d9; choose one of none, d1, d1_printed, d2, d3.",
+        ),
+        (
+            {"perturb": "d2", "perturb_translation_std": float("nan")},
+            "invalid perturbation settings (--env.perturb=d2 --env.perturb_translation_std=nan): "
+            "PerturbationProtocol.translation_std is a standard deviation and must be finite",
+        ),
+    ],
+)
+def test_bad_perturbation_settings_fail_before_any_simulation(fields, message):
+    with pytest.raises(PerturbationConfigError) as error:
+        LiberoPerturbedEnvConfig(task="libero_object", **fields)
+    assert message in str(error.value)
+
+
+def test_bad_perturbation_setting_is_the_last_line_lerobot_eval_prints():
+    """draccus wraps a config's ValueError in "Couldn't instantiate class ..."; ours passes through."""
+    import draccus
+    from lerobot.configs.eval import EvalPipelineConfig
+
+    args = ["--env.type=libero_perturbed", "--env.perturb=d2", "--env.perturb_translation_std=nan"]
+    with pytest.raises(draccus.utils.DecodingError) as error:
+        draccus.parse(EvalPipelineConfig, args=args)
+    assert (
+        "--env.perturb_translation_std=nan): PerturbationProtocol.translation_std"
+        in (str(error.value).splitlines()[-1])
+    )
+    command = [sys.executable, "-m", "lerobot.scripts.lerobot_eval", "--policy.path=unused/checkpoint",
+               "--env.type=libero_perturbed", "--env.task=libero_object", "--env.perturb=d9"]  # fmt: skip
+    result = subprocess.run(command, capture_output=True, text=True, stdin=subprocess.DEVNULL, timeout=300)
+    assert result.returncode != 0
+    last = result.stderr.strip().splitlines()[-1]
+    assert "unknown perturbation level --env.perturb=d9; choose one of none, d1, d1_printed, d2, d3." in last
 
 
 def test_async_vector_env_gives_paired_per_episode_perturbations(libero_assets):
@@ -171,9 +209,10 @@ def test_lerobot_eval_runs_a_builtin_policy_under_perturbation(
     per_step = ("policy_actions", "executed_actions", "perturbed", "eef_pos", "loop_ms", "env_ms", "gap_ms",
                 "inference_ms")  # fmt: skip
     documented = {"format_version", "suite", "task_id", "level", "env_index", "episode_key", "seeded", "success",
-                  "success_step", "n_steps", "ended_by", "truncated", "eef_pos_initial", *per_step}  # fmt: skip
+                  "success_step", "n_steps", "ended_by", "truncated", "eef_pos_initial", "protocol", *per_step}  # fmt: skip
     assert set(record) == documented
     assert record["n_steps"] == 40 and record["seeded"] and record["episode_key"] == 1000
+    assert record["protocol"] == PERTURBATION_PRESETS["d2"].to_dict()
     for key in per_step:
         assert len(record[key]) == record["n_steps"], key
     assert all(len(a) == 7 for a in record["executed_actions"]) and all(

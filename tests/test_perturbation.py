@@ -13,7 +13,9 @@ import pytest
 
 from lerobot_dsvla.envs import perturbation as perturbation_module
 from lerobot_dsvla.envs.perturbation import (
+    DEFAULT_LEVELS,
     PAPER_PRINTED_VALUES,
+    PERTURBATION_LEVELS,
     PERTURBATION_PRESETS,
     ActionPerturbationWrapper,
     PerturbationProtocol,
@@ -69,6 +71,8 @@ TABLE = {
     # level: (active steps, translation-overwrite steps, gripper steps, trans std, rot std, override, mode)
     "none": ([], [], [], 0.0, 0.0, None, "none"),
     "d1": (list(range(10, 20)), [], list(range(10, 20)), 0.005, 0.002, None, "flip"),
+    # d1 with the translation std the paper prints.
+    "d1_printed": (list(range(10, 20)), [], list(range(10, 20)), 0.1, 0.002, None, "flip"),
     "d2": (list(range(10, 35)), list(range(10, 20)), list(range(10, 28)), 0.010, 0.004, (0.5, 0, 0), "close"),
     "d3": (
         list(range(10, 45)),
@@ -83,11 +87,32 @@ TABLE = {
 
 
 def test_preset_keys_and_paper_note():
-    assert list(PERTURBATION_PRESETS) == ["none", "d1", "d2", "d3"]
+    assert PERTURBATION_LEVELS == ("none", "d1", "d1_printed", "d2", "d3") == tuple(PERTURBATION_PRESETS)
+    assert DEFAULT_LEVELS == ("none", "d1", "d2", "d3")
     assert PAPER_PRINTED_VALUES["d1"]["translation_std"] == 0.1
     assert PERTURBATION_PRESETS["d1"].translation_std == 0.005
     printed = PerturbationProtocol.from_level("d1", **PAPER_PRINTED_VALUES["d1"])
-    assert printed.translation_std == 0.1 and printed.rotation_std == 0.002
+    assert printed == PerturbationProtocol.from_level("D1_Printed")
+    assert dataclasses.replace(printed, translation_std=0.005) == PERTURBATION_PRESETS["d1"]
+
+
+def test_d1_printed_noise_has_the_printed_std():
+    p = PERTURBATION_PRESETS["d1_printed"]
+    rng = np.random.default_rng(0)
+    noise = np.stack([perturb_action(np.zeros(7, np.float32), 10, p, rng)[1]["noise"] for _ in range(20000)])
+    np.testing.assert_allclose(noise.std(axis=0), [0.1] * 3 + [0.002] * 3, rtol=0.03)
+
+
+@pytest.mark.parametrize("level", PERTURBATION_LEVELS)
+def test_every_level_has_an_env_preset_file(level):
+    from pathlib import Path
+
+    from lerobot_dsvla.envs.configs import LiberoPerturbedEnvConfig
+
+    path = Path(__file__).resolve().parents[1] / "configs" / "env" / f"libero_perturbed_{level}.json"
+    env = dict(json.loads(path.read_text())["env"])
+    assert env.pop("type") == "libero_perturbed"
+    assert LiberoPerturbedEnvConfig(**env).protocol == PERTURBATION_PRESETS[level]
 
 
 @pytest.mark.parametrize("level", list(TABLE))
@@ -377,7 +402,7 @@ def test_protocol_validation(kwargs, match):
 
 
 def test_unknown_level():
-    with pytest.raises(ValueError, match=r"Unknown perturbation level 'd4'.*\['none', 'd1', 'd2', 'd3'\]"):
+    with pytest.raises(ValueError, match=r"Unknown perturbation level 'd4'; valid levels are none, d1, d1_printed, d2, d3\."):
         PerturbationProtocol.from_level("d4")
     with pytest.raises(ValueError, match=r"Unknown perturbation level 'hard'"):
         ActionPerturbationWrapper(RecordingEnv(), "hard")
@@ -402,10 +427,11 @@ def test_window_past_horizon():
 @pytest.mark.parametrize(
     ("action", "match"),
     [
-        (np.zeros((1, 7)), r"shape \(1, 7\); expected \(7,\)"),
-        (np.zeros(6), r"shape \(6,\); expected \(7,\)"),
-        (np.zeros((7, 1)), r"shape \(7, 1\); expected \(7,\)"),
-        (0.5, r"shape \(\); expected \(7,\)"),
+        (np.zeros((1, 7)), r"one unbatched array of 7 floats .* shape \(7,\); got shape \(1, 7\)"),
+        (np.zeros(6), r"shape \(7,\); got shape \(6,\)"),
+        (np.zeros((7, 1)), r"shape \(7,\); got shape \(7, 1\)"),
+        (0.5, r"shape \(7,\); got a single number \(0\.5\)"),
+        (None, r"action is None; an action must be 7 finite floats in \[-1, 1\] \(3 translation"),
         (["a"] * 7, r"must be numeric"),
         ([0, 0, np.nan, 0, 0, np.inf, 0], r"non-finite values \(NaN/inf\) in dims \[2, 5\].*policy's output"),
         ([0, 0, 0, 0, 0, 0, 1e300], r"non-finite values \(NaN/inf\) in dims \[6\]"),
@@ -511,3 +537,17 @@ def test_vector_envs(vector_cls):
         assert envs.get_attr("episode_key") == ((0, 2**31 + 1),) * n
     finally:
         envs.close()
+
+
+def test_info_reports_everything_the_wrapper_applied():
+    """The overwrite and gripper flags and the noise the wrapper applied reach ``info`` (not dropped)."""
+    w = ActionPerturbationWrapper(RecordingEnv(), "d2")
+    actions = _policy_actions(HORIZON, 11)
+    infos = _rollout(w, actions, seed=4)
+    rng = np.random.default_rng(np.random.SeedSequence([0, 4]))  # the wrapper's documented key
+    for step, (action, info) in enumerate(zip(actions, infos, strict=True)):
+        executed, record = perturb_action(action, step, PERTURBATION_PRESETS["d2"], rng)
+        assert bool(info["translation_overridden"]) == record["translation_overridden"] == (10 <= step < 20)
+        assert bool(info["gripper_overridden"]) == record["gripper_overridden"] == (10 <= step < 28)
+        np.testing.assert_array_equal(info["noise"], record["noise"])
+        np.testing.assert_array_equal(info["executed_action"], executed)

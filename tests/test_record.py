@@ -21,6 +21,25 @@ from lerobot_dsvla.tools.record import (
 
 IMAGE_SIZE = 64
 REPO_ID = "local/test_expert"
+BASE_ARGS = ["--suite", "libero_object", "--task-ids", "0", "--no-progress"]
+
+
+def old_dataset(root: Path) -> dict[str, bytes]:
+    """A folder with a LeRobot dataset's marker and some data; returns its files' contents."""
+    (root / "meta").mkdir(parents=True)
+    (root / "meta" / "info.json").write_text('{"codebase_version": "v3.0"}')
+    (root / "data").mkdir()
+    (root / "data" / "file-000.parquet").write_bytes(b"old episodes")
+    return contents(root)
+
+
+def contents(root: Path) -> dict[str, bytes]:
+    return {p.relative_to(root).as_posix(): p.read_bytes() for p in sorted(root.rglob("*")) if p.is_file()}
+
+
+def siblings(root: Path) -> list[str]:
+    """Hidden staging or replaced folders left beside ``root``."""
+    return sorted(p.name for p in root.parent.iterdir() if p.name.startswith(f".{root.name}."))
 
 
 def test_features_and_parser() -> None:
@@ -39,6 +58,10 @@ def test_features_and_parser() -> None:
         ["--suite", "libero_object", "--task-ids", "0", "1", "--output-dir", "x"]
     )
     assert args.task_ids == [0, 1] and args.image_size == 128 and args.perturb == "none"
+    assert (
+        build_parser().parse_args([*BASE_ARGS, "--output-dir", "x", "--perturb", "d1_printed"]).perturb
+        == "d1_printed"
+    )
 
 
 def test_refuses_to_overwrite(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
@@ -53,11 +76,54 @@ def test_refuses_to_overwrite(tmp_path: Path, capsys: pytest.CaptureFixture[str]
     assert (root / "keep.txt").read_text() == "data"
 
 
+def test_overwrite_never_deletes_a_folder_that_is_not_a_dataset(tmp_path, capsys) -> None:
+    root = tmp_path / "notes"
+    root.mkdir()
+    (root / "keep.txt").write_text("data")
+    assert main([*BASE_ARGS, "--output-dir", str(root), "--overwrite"]) == 2
+    assert "is not a LeRobot dataset (it has no meta/info.json)" in capsys.readouterr().err
+    assert contents(root) == {"keep.txt": b"data"}
+
+
+@pytest.mark.parametrize(
+    ("extra", "message"),
+    [
+        (["--max-steps", "0"], "max_steps must be >= 1"),
+        (["--episodes-per-task", "0"], "episodes_per_task must be >= 1"),
+        (["--action-noise", "-1"], "action_noise must be a finite std"),
+        (["--image-size", "4"], "image_size must be >= 8"),
+    ],
+)
+def test_overwrite_validates_before_touching_the_old_dataset(tmp_path, capsys, extra, message) -> None:
+    root = tmp_path / "ds"
+    before = old_dataset(root)
+    assert main([*BASE_ARGS, "--output-dir", str(root), "--overwrite", *extra]) == 2
+    assert message in capsys.readouterr().err
+    assert contents(root) == before and siblings(root) == []
+
+
+@pytest.mark.libero
+@pytest.mark.parametrize(
+    ("argv", "message"),
+    [
+        (["--suite", "libero_nope", "--task-ids", "0"], "Unknown LIBERO suite 'libero_nope'"),
+        (["--suite", "libero_object", "--task-ids", "12"], "task_id 12 out of range [0, 9]"),
+    ],
+)
+def test_unknown_suite_or_task_leaves_the_old_dataset(libero_assets, tmp_path, capsys, argv, message) -> None:
+    root = tmp_path / "ds"
+    before = old_dataset(root)
+    assert main([*argv, "--output-dir", str(root), "--overwrite", "--no-progress"]) == 2
+    assert message in capsys.readouterr().err
+    assert contents(root) == before and siblings(root) == []
+
+
 @pytest.mark.libero
 def test_record_two_episodes(libero_assets: Path, tmp_path: Path) -> None:
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
     root = tmp_path / "ds"
+    old_dataset(root)  # replaced at the end (overwrite=True)
     summary = record_dataset(
         "libero_object",
         [0],
@@ -67,9 +133,11 @@ def test_record_two_episodes(libero_assets: Path, tmp_path: Path) -> None:
         repo_id=REPO_ID,
         hard_reset=False,
         progress=False,
+        overwrite=True,
     )
     assert (summary.n_saved, summary.n_failed) == (2, 0)
     assert summary.root == root.resolve()
+    assert not (root / "data" / "file-000.parquet").exists() and siblings(root) == []
 
     ds = LeRobotDataset(REPO_ID, root=root)
     assert ds.fps == FPS == 20
@@ -101,12 +169,14 @@ def test_all_failed_writes_nothing(
     libero_assets: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
     root = tmp_path / "ds"
-    argv = ["--suite", "libero_object", "--task-ids", "0", "--output-dir", str(root)]
-    argv += ["--image-size", "32", "--max-steps", "3", "--soft-reset", "--no-progress"]
-    assert main(argv) == 1
+    argv = [*BASE_ARGS, "--image-size", "32", "--max-steps", "3", "--soft-reset"]
+    assert main([*argv, "--output-dir", str(root)]) == 1
     err = capsys.readouterr().err
     assert "no expert episode succeeded" in err
-    assert not root.exists()
+    assert not root.exists() and siblings(root) == []
+    before = old_dataset(root)  # with --overwrite, a run that saves nothing keeps the old dataset
+    assert main([*argv, "--output-dir", str(root), "--overwrite"]) == 1
+    assert contents(root) == before and siblings(root) == []
 
 
 def test_action_noise_perturbs_only_the_executed_translation() -> None:

@@ -136,7 +136,25 @@ def test_no_perturbation_info_means_executed_equals_policy_and_missing_eef(tmp_p
     assert rec["executed_actions"] == rec["policy_actions"]
     assert rec["perturbed"] == [False, False]
     assert rec["eef_pos"] == [None, None] and rec["eef_pos_initial"] is None
-    assert rec["level"] == "none"
+    assert rec["level"] == "none" and rec["protocol"] is None  # no protocol given, none inside
+
+
+def test_records_carry_the_protocol_applied(tmp_path):
+    """The protocol in a record is the one applied, overrides included: given, or read off the wrapper."""
+    from lerobot_dsvla.envs.perturbation import ActionPerturbationWrapper, PerturbationProtocol
+
+    applied = PerturbationProtocol.from_level("d2", translation_std=0.05, seed=3)
+    inner = ActionPerturbationWrapper(TinyArm(k=40), applied, horizon=100)
+    for given in (applied, applied.to_dict(), None):
+        path = tmp_path / f"{type(given).__name__}.jsonl"
+        env = EpisodeRecorderWrapper(inner, path, suite="libero_goal", task_id=0, level="d2", protocol=given)
+        env.reset(seed=0)
+        for _ in range(40):
+            env.step(_act(0.0))
+        (rec,) = _read(path)
+        assert rec["protocol"] == applied.to_dict() and rec["protocol"]["translation_std"] == 0.05
+        assert PerturbationProtocol.from_dict(rec["protocol"]) == applied
+        assert rec["perturbed"] == [10 <= t < 35 for t in range(40)]
 
 
 def test_ended_by_reset_close_and_never_empty(tmp_path):

@@ -6,19 +6,104 @@ gets its ``predict_action_chunk`` (and, for policies that do not route through i
 ``select_action``) wrapped to report each forward's wall time to
 :mod:`lerobot_dsvla.envs.timing`, where the episode recorder picks it up. Nothing else of
 the loop changes, so any LeRobot policy is measured the same way.
+
+Before LeRobot builds anything, a local ``--policy.path`` is checked (:func:`check_checkpoint`):
+LeRobot builds the envs before it loads the weights, so a truncated ``model.safetensors`` would
+otherwise fail only after the simulator is up, with a message that does not name the file.
 """
 
 from __future__ import annotations
 
 import functools
+import json
+import struct
 import sys
 import threading
 import time
+from pathlib import Path
 from typing import Any
 
 from lerobot_dsvla.envs import timing
 
 _state = threading.local()
+
+WEIGHTS_FILE = "model.safetensors"
+CONFIG_FILE = "config.json"
+
+
+class CheckpointError(Exception):
+    """A local checkpoint folder is missing a file or holds a broken one; the message names it."""
+
+
+def check_safetensors(path: str | Path) -> None:
+    """Check that a ``.safetensors`` file is complete: its header parses and covers the file.
+
+    Reads only the header, so it costs the same for any file size.
+
+    Args:
+        path: The file.
+
+    Raises:
+        CheckpointError: If the file is shorter than its header says (an interrupted copy or
+            download) or its header is not a safetensors header.
+    """
+    path = Path(path)
+    size = path.stat().st_size
+    advice = "copy or download the checkpoint again (or re-save it)"
+    with path.open("rb") as f:
+        prefix = f.read(8)
+        if len(prefix) < 8:
+            raise CheckpointError(f"{path} is truncated ({size} bytes, not even a header); {advice}.")
+        (header_len,) = struct.unpack("<Q", prefix)
+        if 8 + header_len > size:
+            raise CheckpointError(
+                f"{path} is truncated: its header alone needs {8 + header_len} bytes, the file has {size}; "
+                f"{advice}."
+            )
+        try:
+            header = json.loads(f.read(header_len))
+        except (UnicodeDecodeError, json.JSONDecodeError):
+            raise CheckpointError(
+                f"{path} is not a safetensors file (unreadable header); {advice}."
+            ) from None
+    if not isinstance(header, dict):
+        raise CheckpointError(f"{path} is not a safetensors file (unreadable header); {advice}.")
+    ends = [
+        int(t["data_offsets"][1]) for k, t in header.items() if k != "__metadata__" and isinstance(t, dict)
+    ]
+    expected = 8 + header_len + max(ends, default=0)
+    if size < expected:
+        raise CheckpointError(
+            f"{path} is truncated: {size} bytes, its header describes {expected}; {advice}."
+        )
+
+
+def check_checkpoint(folder: str | Path) -> None:
+    """Check a local LeRobot checkpoint folder: a readable ``config.json`` and complete weights.
+
+    Args:
+        folder: The folder given as ``--policy.path``.
+
+    Raises:
+        CheckpointError: If ``config.json`` or ``model.safetensors`` is missing or broken.
+    """
+    folder = Path(folder)
+    config = folder / CONFIG_FILE
+    if not config.is_file():
+        raise CheckpointError(
+            f"{folder} is not a LeRobot checkpoint: it has no {CONFIG_FILE}. A training run writes "
+            "checkpoints to <output_dir>/checkpoints/<step>/pretrained_model."
+        )
+    try:
+        data = json.loads(config.read_text())
+    except (UnicodeDecodeError, json.JSONDecodeError) as err:
+        raise CheckpointError(f"{config} is not valid JSON ({err}).") from None
+    if not isinstance(data, dict) or "type" not in data:
+        raise CheckpointError(f'{config} is not a LeRobot policy config (no "type" field).')
+    weights = folder / WEIGHTS_FILE
+    if not weights.is_file():
+        raise CheckpointError(f"{folder} has no {WEIGHTS_FILE}: the checkpoint's weights are missing.")
+    check_safetensors(weights)
 
 
 def _timed_forward(method: Any) -> Any:
@@ -60,8 +145,28 @@ def instrument_policy(policy: Any) -> Any:
     return policy
 
 
+def _policy_path(argv: list[str]) -> str | None:
+    for arg in argv:
+        if arg.startswith("--policy.path="):
+            return arg.split("=", 1)[1]
+    return None
+
+
 def main(argv: list[str] | None = None) -> None:
-    """Entry point: the arguments are ``lerobot-eval``'s."""
+    """Entry point: the arguments are ``lerobot-eval``'s.
+
+    Raises:
+        SystemExit: With the checkpoint's problem as the message, if a local ``--policy.path`` is
+            broken (see :func:`check_checkpoint`).
+    """
+    args = list(sys.argv[1:] if argv is None else argv)
+    path = _policy_path(args)
+    if path is not None and Path(path).is_dir():
+        try:
+            check_checkpoint(path)
+        except CheckpointError as err:
+            raise SystemExit(f"eval_launcher: {err}") from None
+
     from lerobot.scripts import lerobot_eval
 
     original = lerobot_eval.make_policy

@@ -4,8 +4,8 @@ protocol.
 Every LIBERO option of LeRobot's ``--env.type=libero`` keeps working (suites, task ids, cameras,
 image sizes, control mode, ...). On top of it:
 
-- ``--env.perturb=none|d1|d2|d3`` picks a preset of :data:`PERTURBATION_PRESETS`; each protocol
-  field can be overridden (``--env.perturb_translation_std=0.1``, ...);
+- ``--env.perturb=none|d1|d1_printed|d2|d3`` picks a preset of :data:`PERTURBATION_PRESETS`; each
+  protocol field can be overridden (``--env.perturb_translation_std=0.1``, ...);
 - the default episode horizon is the paper's per suite (:data:`PAPER_HORIZONS`); LIBERO's 10
   settle steps run inside ``reset`` and stay outside it;
 - ``--env.assets_dir`` points hf-libero at a local copy of the LIBERO assets (no Hub needed);
@@ -26,7 +26,7 @@ from typing import Any
 import gymnasium as gym
 from lerobot.envs.configs import EnvConfig, LiberoEnv
 
-from lerobot_dsvla.envs.perturbation import PERTURBATION_PRESETS, PerturbationProtocol
+from lerobot_dsvla.envs.perturbation import PERTURBATION_LEVELS, PerturbationProtocol
 
 # Policy-step horizons of the paper (and starVLA's LIBERO eval); LeRobot uses 280 for spatial.
 PAPER_HORIZONS: dict[str, int] = {
@@ -37,6 +37,29 @@ PAPER_HORIZONS: dict[str, int] = {
 }
 DEFAULT_HORIZON = 520
 
+# Protocol field -> the --env flag that overrides it (the seed always comes from --env.perturb_seed).
+PROTOCOL_FLAGS: dict[str, str] = {
+    "start": "perturb_start",
+    "length": "perturb_length",
+    "translation_std": "perturb_translation_std",
+    "rotation_std": "perturb_rotation_std",
+    "translation_override": "perturb_translation_override",
+    "override_steps": "perturb_override_steps",
+    "gripper_mode": "perturb_gripper_mode",
+    "gripper_steps": "perturb_gripper_steps",
+    "seed": "perturb_seed",
+}
+
+
+class PerturbationConfigError(Exception):
+    """An invalid ``--env.perturb*`` setting (unknown level, bad value, window past the horizon).
+
+    Deliberately not a ``ValueError``: draccus, which parses ``lerobot-eval``'s command line, turns a
+    ``ValueError`` raised while building a config into "Couldn't instantiate class ..." and prints
+    the real cause above it. This exception passes through, so its message is the last line a user
+    sees.
+    """
+
 
 @EnvConfig.register_subclass("libero_perturbed")
 @dataclass
@@ -44,7 +67,8 @@ class LiberoPerturbedEnvConfig(LiberoEnv):
     """LeRobot's LIBERO env config plus the action-perturbation protocol.
 
     Args:
-        perturb: Perturbation level: "none", "d1", "d2" or "d3".
+        perturb: Perturbation level, one of :data:`PERTURBATION_LEVELS` ("none", "d1", "d1_printed",
+            "d2", "d3").
         perturb_start: Override of the window's first policy step.
         perturb_length: Override of the window's length in policy steps.
         perturb_translation_std: Override of the Gaussian noise std on action dims 0-2.
@@ -77,7 +101,13 @@ class LiberoPerturbedEnvConfig(LiberoEnv):
         # Builds and validates the protocol now, so a bad level or value fails before any sim starts.
         protocol = self.protocol
         for suite in self.suites:
-            protocol.validate_horizon(self.horizon_for(suite))
+            try:
+                protocol.validate_horizon(self.horizon_for(suite))
+            except ValueError as err:
+                raise PerturbationConfigError(
+                    f"libero_perturbed: --env.perturb={self.perturb} on {suite}: {err} (the horizon is "
+                    "--env.episode_length, else the paper's per-suite horizon)"
+                ) from None
 
     @property
     def suites(self) -> list[str]:
@@ -85,29 +115,30 @@ class LiberoPerturbedEnvConfig(LiberoEnv):
 
     @property
     def protocol(self) -> PerturbationProtocol:
-        """The perturbation protocol: the preset of ``perturb`` with the CLI overrides applied."""
-        if self.perturb not in PERTURBATION_PRESETS:
-            raise ValueError(
-                f"Unknown perturbation level --env.perturb={self.perturb!r}; "
-                f"choose one of {sorted(PERTURBATION_PRESETS)}."
+        """The perturbation protocol: the preset of ``perturb`` with the CLI overrides applied.
+
+        Raises:
+            PerturbationConfigError: If the level is unknown or an override is invalid; the
+                message names the flags involved.
+        """
+        if self.perturb not in PERTURBATION_LEVELS:
+            raise PerturbationConfigError(
+                f"libero_perturbed: unknown perturbation level --env.perturb={self.perturb}; "
+                f"choose one of {', '.join(PERTURBATION_LEVELS)}."
             )
-        overrides: dict[str, Any] = {
-            "start": self.perturb_start,
-            "length": self.perturb_length,
-            "translation_std": self.perturb_translation_std,
-            "rotation_std": self.perturb_rotation_std,
-            "translation_override": (
-                tuple(self.perturb_translation_override)
-                if self.perturb_translation_override is not None
-                else None
-            ),
-            "override_steps": self.perturb_override_steps,
-            "gripper_mode": self.perturb_gripper_mode,
-            "gripper_steps": self.perturb_gripper_steps,
-        }
-        changes = {k: v for k, v in overrides.items() if v is not None}
-        changes["seed"] = self.perturb_seed
-        return PerturbationProtocol.from_level(self.perturb, **changes)
+        changes: dict[str, Any] = {}
+        for name, flag in PROTOCOL_FLAGS.items():
+            value = getattr(self, flag)
+            if value is not None:
+                changes[name] = tuple(value) if name == "translation_override" else value
+        try:
+            return PerturbationProtocol.from_level(self.perturb, **changes)
+        except ValueError as err:
+            flags = " ".join(f"--env.{PROTOCOL_FLAGS[k]}={v}" for k, v in changes.items() if k != "seed")
+            raise PerturbationConfigError(
+                f"libero_perturbed: invalid perturbation settings (--env.perturb={self.perturb}"
+                f"{' ' + flags if flags else ''}): {err}"
+            ) from None
 
     def horizon_for(self, suite: str) -> int:
         """Policy-step horizon of ``suite``: ``episode_length`` if set, else the paper's."""
@@ -223,6 +254,6 @@ def _make_wrapped_env(
 
         path = Path(record_dir) / f"episodes-{suite}-task{task_id}-env{env_index}-pid{os.getpid()}.jsonl"
         env = EpisodeRecorderWrapper(
-            env, path, suite=suite, task_id=task_id, level=level, env_index=env_index
+            env, path, suite=suite, task_id=task_id, level=level, env_index=env_index, protocol=protocol
         )
     return env

@@ -34,7 +34,9 @@ import numpy as np
 __all__ = [
     "ACTION_DIM",
     "GRIPPER_MODES",
+    "DEFAULT_LEVELS",
     "PAPER_PRINTED_VALUES",
+    "PERTURBATION_LEVELS",
     "PERTURBATION_PRESETS",
     "SEEDLESS_EPISODE_OFFSET",
     "ActionPerturbationWrapper",
@@ -218,7 +220,7 @@ class PerturbationProtocol:
 
     @classmethod
     def from_level(cls, level: str, **overrides: Any) -> PerturbationProtocol:
-        """The preset for ``level`` (``"none"``, ``"d1"``, ``"d2"``, ``"d3"``), with ``overrides`` applied.
+        """The preset for ``level`` (one of :data:`PERTURBATION_LEVELS`), with ``overrides`` applied.
 
         Args:
             level: Preset name, case-insensitive.
@@ -230,17 +232,30 @@ class PerturbationProtocol:
         key = level.strip().lower() if isinstance(level, str) else level
         if key not in PERTURBATION_PRESETS:
             raise ValueError(
-                f"Unknown perturbation level {level!r}; valid levels are {list(PERTURBATION_PRESETS)}."
+                f"Unknown perturbation level {level!r}; valid levels are {', '.join(PERTURBATION_LEVELS)}."
             )
         return PERTURBATION_PRESETS[key].replace(**overrides) if overrides else PERTURBATION_PRESETS[key]
 
 
+PAPER_PRINTED_VALUES: dict[str, dict[str, float]] = {
+    "d1": {"translation_std": 0.1, "rotation_std": 0.002},
+}
+"""Values the paper prints that differ from the adopted presets.
+
+The paper gives d1's translation std as 0.1 yet says d2 *increases* it to 0.010; ``d1`` uses 0.005,
+which completes the 0.005 / 0.010 / 0.015 progression, and ``d1_printed`` runs the printed value.
+"""
+
+_D1 = PerturbationProtocol(
+    start=10, length=10, translation_std=0.005, rotation_std=0.002, gripper_mode="flip", gripper_steps=10
+)
+
 PERTURBATION_PRESETS: dict[str, PerturbationProtocol] = {
     "none": PerturbationProtocol(),
     # Steps 10-19; the gripper flip lasts the whole window.
-    "d1": PerturbationProtocol(
-        start=10, length=10, translation_std=0.005, rotation_std=0.002, gripper_mode="flip", gripper_steps=10
-    ),
+    "d1": _D1,
+    # d1 with the translation std the paper prints (0.1), so both readings can be reported side by side.
+    "d1_printed": _D1.replace(**PAPER_PRINTED_VALUES["d1"]),
     # Steps 10-34.
     "d2": PerturbationProtocol(
         start=10,
@@ -264,17 +279,13 @@ PERTURBATION_PRESETS: dict[str, PerturbationProtocol] = {
         gripper_steps=25,
     ),
 }
-"""The paper's difficulty levels as adopted in DESIGN.md section 3."""
+"""The paper's difficulty levels as adopted in DESIGN.md section 3, in display order."""
 
-PAPER_PRINTED_VALUES: dict[str, dict[str, float]] = {
-    "d1": {"translation_std": 0.1, "rotation_std": 0.002},
-}
-"""Values the paper prints that differ from :data:`PERTURBATION_PRESETS`.
+PERTURBATION_LEVELS: tuple[str, ...] = tuple(PERTURBATION_PRESETS)
+"""Every level name, in display order (clean first, then by difficulty): the one list to import."""
 
-The paper gives d1's translation std as 0.1 yet says d2 *increases* it to 0.010; the presets use
-0.005, which completes the 0.005 / 0.010 / 0.015 progression. To run the printed value:
-``PerturbationProtocol.from_level("d1", **PAPER_PRINTED_VALUES["d1"])``.
-"""
+DEFAULT_LEVELS: tuple[str, ...] = tuple(lv for lv in PERTURBATION_LEVELS if lv != "d1_printed")
+"""The levels a benchmark runs unless told otherwise: clean and the three adopted difficulties."""
 
 
 def validate_action(action: Any) -> np.ndarray:
@@ -287,6 +298,11 @@ def validate_action(action: Any) -> np.ndarray:
         ValueError: If it is not numeric, not shaped (7,), or has NaN/inf entries (those must
             never reach the simulator).
     """
+    if action is None:
+        raise ValueError(
+            f"The policy's action is None; an action must be {ACTION_DIM} finite floats in [-1, 1] "
+            "(3 translation, 3 rotation, 1 gripper: -1 open, +1 close), e.g. np.zeros(7, np.float32)."
+        )
     try:
         with np.errstate(over="ignore"):  # values beyond float32 range become inf, reported below
             arr = np.array(action, dtype=np.float32)
@@ -296,9 +312,10 @@ def validate_action(action: Any) -> np.ndarray:
             f"{type(action).__name__}: {e}"
         ) from None
     if arr.shape != (ACTION_DIM,):
+        got = f"a single number ({action!r})" if arr.ndim == 0 else f"shape {arr.shape}"
         raise ValueError(
-            f"The policy's action has shape {arr.shape}; expected ({ACTION_DIM},) (one unbatched "
-            "action: 3 translation, 3 rotation, 1 gripper)."
+            f"The policy's action must be one unbatched array of {ACTION_DIM} floats (3 translation, "
+            f"3 rotation, 1 gripper), shape ({ACTION_DIM},); got {got}."
         )
     bad = np.flatnonzero(~np.isfinite(arr))
     if bad.size:
@@ -383,7 +400,9 @@ class ActionPerturbationWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
     Policy steps are counted from 0 at every reset. Observations are unchanged: the policy is not
     told about the perturbation. Each ``step`` adds to ``info`` a flat dict ``"perturbation"``
     (numpy values, so vector envs stack it per sub-env) with ``active``, ``step``,
-    ``window_step`` (-1 outside the window), ``policy_action`` and ``executed_action``.
+    ``window_step`` (-1 outside the window), ``policy_action``, ``executed_action``,
+    ``translation_overridden``, ``gripper_overridden`` and ``noise`` (the 6 values added to dims
+    0-5). The protocol itself is the wrapper's ``protocol`` attribute.
 
     The noise comes from a private generator re-created at every reset from the key
     ``[protocol.seed, seed]`` (``reset(seed=seed)``) or ``[protocol.seed, 2**31 + k]`` when no seed
@@ -511,6 +530,9 @@ class ActionPerturbationWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
                 "window_step": np.int64(record["window_step"]),
                 "policy_action": policy_action,
                 "executed_action": executed,
+                "translation_overridden": np.bool_(record["translation_overridden"]),
+                "gripper_overridden": np.bool_(record["gripper_overridden"]),
+                "noise": np.asarray(record["noise"], dtype=np.float64),
             },
         }
         self.policy_step += 1

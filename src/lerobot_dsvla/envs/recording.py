@@ -18,6 +18,7 @@ import gymnasium as gym
 import numpy as np
 
 from lerobot_dsvla.envs import timing
+from lerobot_dsvla.envs.perturbation import PerturbationProtocol
 
 RECORD_FORMAT_VERSION = 1
 """Version of the episode record format written by :class:`EpisodeRecorderWrapper`."""
@@ -105,6 +106,7 @@ class EpisodeRecorderWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
         task_id: int,
         level: str = "none",
         env_index: int = 0,
+        protocol: PerturbationProtocol | Mapping[str, Any] | None = None,
     ) -> None:
         """Wrap ``env``.
 
@@ -113,9 +115,20 @@ class EpisodeRecorderWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
             output_path: JSON-lines file the episodes are appended to; parent folders are created.
             suite: LIBERO suite name, e.g. ``"libero_goal"``.
             task_id: Task index within the suite.
-            level: Perturbation level name (``"none"``, ``"d1"``, ``"d2"``, ``"d3"``).
+            level: Perturbation level name (one of ``PERTURBATION_LEVELS``).
             env_index: Index of this sub-env in its vector env.
+            protocol: The perturbation protocol actually applied, overrides included; written into
+                every record. Defaults to the ``protocol`` of an
+                :class:`~lerobot_dsvla.envs.ActionPerturbationWrapper` inside ``env``, if any.
         """
+        if protocol is None:
+            try:
+                protocol = env.get_wrapper_attr("protocol")
+            except AttributeError:
+                protocol = None
+        if isinstance(protocol, Mapping):
+            protocol = PerturbationProtocol.from_dict(protocol)
+        protocol_dict = None if protocol is None else protocol.to_dict()
         gym.utils.RecordConstructorArgs.__init__(
             self,
             output_path=str(output_path),
@@ -123,6 +136,7 @@ class EpisodeRecorderWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
             task_id=int(task_id),
             level=level,
             env_index=int(env_index),
+            protocol=protocol_dict,
         )
         gym.Wrapper.__init__(self, env)
         self.output_path = Path(output_path)
@@ -131,6 +145,7 @@ class EpisodeRecorderWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
         self.task_id = int(task_id)
         self.level = str(level)
         self.env_index = int(env_index)
+        self.protocol: dict[str, Any] | None = protocol_dict
         self.n_written = 0
         self._episode: dict[str, Any] | None = None
         self._finished = False  # the open episode ended; steps until the next reset are ignored
@@ -228,6 +243,7 @@ class EpisodeRecorderWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
             "suite": self.suite,
             "task_id": self.task_id,
             "level": self.level,
+            "protocol": self.protocol,
             "env_index": self.env_index,
             "episode_key": ep["episode_key"],
             "seeded": ep["seeded"],

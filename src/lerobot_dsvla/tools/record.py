@@ -29,6 +29,7 @@ from __future__ import annotations
 
 import argparse
 import logging
+import os
 import shutil
 import sys
 import time
@@ -39,6 +40,8 @@ from typing import Any
 
 import numpy as np
 
+from lerobot_dsvla.envs.perturbation import PERTURBATION_LEVELS
+
 logger = logging.getLogger(__name__)
 
 DEFAULT_REPO_ID = "local/dsvla_libero_expert"
@@ -46,7 +49,7 @@ FPS = 20  # LIBERO's control frequency, LeRobot's LiberoEnv config fps
 STATE_NAMES = ["x", "y", "z", "axis_angle1", "axis_angle2", "axis_angle3", "gripper_left", "gripper_right"]
 ACTION_NAMES = ["x", "y", "z", "roll", "pitch", "yaw", "gripper"]
 IMAGE_KEYS = ("observation.images.image", "observation.images.image2")
-PERTURB_LEVELS = ("none", "d1", "d2", "d3")
+DATASET_MARKER = Path("meta") / "info.json"  # every LeRobotDataset has it; --overwrite replaces only these
 
 
 @dataclass
@@ -118,15 +121,41 @@ class _PolicyView:
         return frame
 
 
-def _prepare_root(root: Path, overwrite: bool) -> None:
-    if root.exists() and any(root.iterdir()):
-        if not overwrite:
-            raise FileExistsError(
-                f"Output dir {root} exists and is not empty; pass --overwrite (overwrite=True) to replace it."
-            )
-        shutil.rmtree(root)
-    elif root.exists():
-        root.rmdir()  # LeRobotDataset.create insists on creating the root itself
+def _check_output_dir(root: Path, overwrite: bool) -> None:
+    """Refuse an output folder that may not be replaced; deletes nothing.
+
+    Raises:
+        FileExistsError: ``root`` is a file, or a non-empty folder and ``overwrite`` is false, or
+            a non-empty folder that is not a LeRobot dataset (no ``meta/info.json``).
+    """
+    if not root.exists():
+        return
+    if not root.is_dir():
+        raise FileExistsError(f"Output dir {root} exists and is a file; choose another --output-dir.")
+    if not any(root.iterdir()):
+        return
+    if not overwrite:
+        raise FileExistsError(
+            f"Output dir {root} exists and is not empty; pass --overwrite (overwrite=True) to replace it."
+        )
+    if not (root / DATASET_MARKER).is_file():
+        raise FileExistsError(
+            f"Output dir {root} is not a LeRobot dataset (it has no {DATASET_MARKER.as_posix()}), so "
+            "--overwrite will not delete it; choose another --output-dir or remove the folder yourself."
+        )
+
+
+def _replace_folder(new: Path, root: Path) -> None:
+    """Move the finished dataset ``new`` to ``root``, replacing what is there only now."""
+    if root.exists() and not any(root.iterdir()):
+        root.rmdir()
+    if not root.exists():
+        os.replace(new, root)
+        return
+    old = root.with_name(f".{root.name}.replaced-{os.getpid()}")
+    os.replace(root, old)
+    os.replace(new, root)
+    shutil.rmtree(old)
 
 
 def record_dataset(
@@ -153,20 +182,23 @@ def record_dataset(
     Args:
         suite: LIBERO suite, e.g. ``"libero_object"``.
         task_ids: Task ids of the suite to record.
-        output_dir: Dataset root (must not exist or be empty unless ``overwrite``).
+        output_dir: Dataset root (must not exist or be empty unless ``overwrite``). The episodes are
+            recorded into a hidden sibling folder that replaces it at the end, and only if at least
+            one episode was saved: a failed or interrupted run leaves an old dataset as it was.
         episodes_per_task: Episodes attempted per task, from consecutive fixed initial states.
         start_init_state: Index of the first initial state (wraps around the task's 50).
         image_size: Height and width of both cameras.
         repo_id: Repo id stored in the dataset metadata.
-        perturb: Action-perturbation level applied to executed actions ("none", "d1", "d2", "d3");
-            the recorded action is always the expert's own command.
+        perturb: Action-perturbation level applied to executed actions (one of
+            ``PERTURBATION_LEVELS``); the recorded action is always the expert's own command.
         action_noise: Std of Gaussian noise added to the executed translation (dims 0-2, action
             units) at every step; the recorded action stays the expert's command. 0 disables it.
         max_steps: Policy-step limit per episode; defaults to the suite's horizon (``PAPER_HORIZONS``).
         assets_dir: LIBERO assets folder (see :func:`~lerobot_dsvla.envs.libero_setup.prepare_libero`).
         seed: Base seed; episode ``i`` (counted over the whole run) resets with ``seed + i``.
         use_videos: Encode cameras as MP4 videos instead of PNG images.
-        overwrite: Replace an existing non-empty ``output_dir``.
+        overwrite: Replace an existing LeRobot dataset at ``output_dir`` (a non-empty folder that is
+            not a dataset is never deleted).
         hard_reset: LeRobot's ``hard_reset`` (rebuild the sim on every reset; slower, LeRobot's default).
         progress: Show a tqdm bar over episodes.
 
@@ -174,13 +206,17 @@ def record_dataset(
         A :class:`RecordSummary`. The dataset exists only when ``n_saved > 0``.
 
     Raises:
-        FileExistsError: ``output_dir`` is non-empty and ``overwrite`` is false.
-        ValueError: Invalid arguments, or a task the expert cannot solve.
+        FileExistsError: ``output_dir`` is non-empty and ``overwrite`` is false, or it is not a
+            LeRobot dataset.
+        ValueError: Invalid arguments (an unknown suite or task id included), or a task the
+            expert cannot solve.
+
+    Every argument is checked before anything is recorded or replaced.
     """
     from lerobot_dsvla.envs.libero_setup import prepare_libero
 
-    if perturb not in PERTURB_LEVELS:
-        raise ValueError(f"perturb must be one of {PERTURB_LEVELS}, got {perturb!r}.")
+    if perturb not in PERTURBATION_LEVELS:
+        raise ValueError(f"perturb must be one of {', '.join(PERTURBATION_LEVELS)}, got {perturb!r}.")
     if not np.isfinite(action_noise) or action_noise < 0:
         raise ValueError(f"action_noise must be a finite std >= 0 (action units), got {action_noise!r}.")
     if episodes_per_task < 1:
@@ -190,8 +226,12 @@ def record_dataset(
     task_ids = [int(t) for t in task_ids]
     if not task_ids:
         raise ValueError("task_ids must name at least one task.")
+    if max_steps is not None and int(max_steps) < 1:
+        raise ValueError(f"max_steps must be >= 1 policy step, got {max_steps}.")
+    if start_init_state < 0:
+        raise ValueError(f"start_init_state must be >= 0, got {start_init_state}.")
     root = Path(output_dir).expanduser().resolve()
-    _prepare_root(root, overwrite)
+    _check_output_dir(root, overwrite)
     prepare_libero(assets_dir)
 
     # Imported late: these import hf-libero, which prepare_libero made prompt- and Hub-free.
@@ -205,8 +245,6 @@ def record_dataset(
     t0 = time.perf_counter()
     suite_obj = _get_suite(suite)
     task_ids = _select_task_ids(len(suite_obj.tasks), task_ids)
-    if max_steps is not None and int(max_steps) < 1:
-        raise ValueError(f"max_steps must be >= 1, got {max_steps}.")
     # The evaluation env's own config (unperturbed here: the wrappers below perturb), so recorded
     # episodes see exactly the env, horizon and observation processing of lerobot-eval.
     env_cfg = LiberoPerturbedEnvConfig(
@@ -221,8 +259,15 @@ def record_dataset(
 
     dataset: LeRobotDataset | None = None
     summary = RecordSummary(n_saved=0, n_failed=0, root=root, repo_id=repo_id, wall_time_s=0.0)
+    # Recorded beside the target and moved there at the end, so the target stays as it was until
+    # a dataset with at least one episode exists (LeRobotDataset.create makes the folder itself).
+    staging = root.with_name(f".{root.name}.recording-{os.getpid()}")
+    root.parent.mkdir(parents=True, exist_ok=True)
+    if staging.exists():
+        shutil.rmtree(staging)
     episode_counter = 0
     bar = tqdm(total=len(task_ids) * episodes_per_task, desc="episodes", unit="ep", disable=not progress)
+    finished = False
     try:
         for task_id in task_ids:
             (make_base,) = env_cfg.base_env_fns(suite_obj, suite, task_id, n_envs=1)
@@ -255,7 +300,7 @@ def record_dataset(
                                 repo_id=repo_id,
                                 fps=FPS,
                                 features=dataset_features(image_size, use_videos),
-                                root=root,
+                                root=staging,
                                 robot_type="panda",
                                 use_videos=use_videos,
                             )
@@ -272,10 +317,15 @@ def record_dataset(
                     bar.set_postfix(saved=summary.n_saved, failed=summary.n_failed)
             finally:
                 env.close()
+        finished = True
     finally:
         bar.close()
         if dataset is not None:
             dataset.finalize()
+        if finished and summary.n_saved > 0:
+            _replace_folder(staging, root)
+        elif staging.exists():
+            shutil.rmtree(staging)
     summary.wall_time_s = time.perf_counter() - t0
     return summary
 
@@ -285,7 +335,7 @@ def perturb_executed_actions(base: Any, perturb: str, action_noise: float, horiz
 
     Args:
         base: The env the expert acts in (7-d actions).
-        perturb: Perturbation level ("none", "d1", "d2", "d3"), applied outermost.
+        perturb: Perturbation level (one of ``PERTURBATION_LEVELS``), applied outermost.
         action_noise: Std of the per-step Gaussian noise on the executed translation (0: none),
             applied innermost, so a level's overrides are noisy too, as the policy's would be.
         horizon: Episode length in policy steps (the noise lasts all of it).
@@ -329,9 +379,10 @@ def build_parser() -> argparse.ArgumentParser:
     )
     parser.add_argument(
         "--perturb",
-        choices=PERTURB_LEVELS,
+        choices=PERTURBATION_LEVELS,
         default="none",
-        help="Perturb the executed actions (d1/d2/d3); the recorded action is the expert's own command.",
+        help="Perturb the executed actions with a level's protocol; the recorded action is the expert's own "
+        "command.",
     )
     parser.add_argument(
         "--action-noise",
@@ -352,7 +403,11 @@ def build_parser() -> argparse.ArgumentParser:
     )
     parser.add_argument("--seed", type=int, default=0, help="Base reset seed (default 0).")
     parser.add_argument("--use-videos", action="store_true", help="Store cameras as MP4 videos (slower).")
-    parser.add_argument("--overwrite", action="store_true", help="Replace a non-empty --output-dir.")
+    parser.add_argument(
+        "--overwrite",
+        action="store_true",
+        help="Replace the LeRobot dataset at --output-dir, once at least one new episode is saved.",
+    )
     parser.add_argument(
         "--soft-reset",
         action="store_true",
