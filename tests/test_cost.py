@@ -216,7 +216,7 @@ def test_paper_table_5_exactly(capsys: pytest.CaptureFixture[str]) -> None:
 
 def test_paper_table_in_text_output(capsys: pytest.CaptureFixture[str]) -> None:
     assert main(["--convention", "paper"]) == 0
-    out = capsys.readouterr().out
+    out = " ".join(capsys.readouterr().out.split())  # the convention text is wrapped
     assert "convention 'paper'" in out and "6 MACs and 6 ACCs" in out
     assert "Paper's Table 5" in out and "DIFFERS" not in out and out.count("equal") == 8
     assert "GR00T is not counted" in out
@@ -331,7 +331,7 @@ def test_cli_help_states_both_conventions(capsys: pytest.CaptureFixture[str]) ->
     with pytest.raises(SystemExit) as exc:
         main(["--help"])
     assert exc.value.code == 0
-    text = capsys.readouterr().out
+    text = " ".join(capsys.readouterr().out.split())
     assert "full (default)" in text and "paper (reproduces the paper's Table 5)" in text
     assert "3.1 + 0.1" in text and "GR00T is not counted" in text
 

@@ -13,6 +13,7 @@ import argparse
 import json
 import sys
 import tempfile
+import textwrap
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field, replace
 from pathlib import Path
@@ -284,6 +285,10 @@ def run(args: argparse.Namespace) -> CostRun:
 # ----------------------------------------------------------------------------- output
 
 
+def _wrap(text: str, indent: str = "  ") -> str:
+    return textwrap.fill(text, width=100, initial_indent=indent, subsequent_indent=indent + "  ")
+
+
 def _m(value: float) -> str:
     return f"{value / 1e6:,.3f} M"
 
@@ -386,7 +391,7 @@ def render_table(run: CostRun) -> str:
     """The readable report: convention, dimensions, rates, both tables, comparison, notes."""
     costs = run.costs
     lines = [f"Action-head cost, convention {run.convention!r} (analytical; effective = ideal event-driven)"]
-    lines += ["  " + CONVENTION_TEXT[run.convention], ""]
+    lines += [_wrap(CONVENTION_TEXT[run.convention]), ""]
     lines += ["Dimensions:"] + [f"  {_describe(n, c)}" for n, c in costs.items()]
     rated = {n: c for n, c in costs.items() if c.firing_rates is not None}
     if rated:
@@ -411,7 +416,7 @@ def render_table(run: CostRun) -> str:
         ]
     if run.convention == "paper" and run.paper_setting:
         lines += [""] + _paper_rows(run)
-    lines += ["", GROOT_NOT_COUNTED]
+    lines += ["", _wrap(GROOT_NOT_COUNTED, indent="")]
     return "\n".join(lines)
 
 
@@ -432,12 +437,13 @@ def to_json(run: CostRun) -> dict[str, Any]:
 
 
 def _build_parser() -> argparse.ArgumentParser:
-    epilog = "Conventions:\n" + "\n".join(f"  {CONVENTION_TEXT[c]}" for c in CONVENTIONS)
-    epilog += (
-        "\nBoth: energy E = C_MAC (3.1 + 0.1) pJ + C_ACC 0.1 pJ; per round = chunk_size (8) internal steps; "
+    both = (
+        "both: energy E = C_MAC (3.1 + 0.1) pJ + C_ACC 0.1 pJ; per round = chunk_size (8) internal steps; "
         "DS-VLA predicts in n_rounds (2) rounds, the OFT-style MLP head (fed the VLM's hidden states, "
-        f"H = {OFT_HIDDEN_SIZE} for Qwen2.5-VL-3B or the checkpoint's VLM width) in one pass.\n{GROOT_NOT_COUNTED}"
+        f"H = {OFT_HIDDEN_SIZE} for Qwen2.5-VL-3B or the checkpoint's VLM width) in one pass."
     )
+    paragraphs = [CONVENTION_TEXT[c] for c in CONVENTIONS] + [both, GROOT_NOT_COUNTED]
+    epilog = "Conventions:\n" + "\n".join(_wrap(p) for p in paragraphs)
     parser = argparse.ArgumentParser(
         prog="lerobot-dsvla-cost",
         description="Analytical parameter / MAC / ACC / energy cost of DS-VLA's action heads (per pass and "
