@@ -378,3 +378,15 @@ def test_temporal_ensembling_blends_overlapping_predictions(backbone):
     torch.testing.assert_close(served[2], expected)
     with pytest.raises(ValueError, match="temporal_ensemble_coeff needs n_action_steps=1"):
         tiny_config(backbone, temporal_ensemble_coeff=0.01, n_action_steps=8)
+
+
+def test_missing_relative_backbone_points_to_the_tiny_backbone_tool(tmp_path, monkeypatch):
+    """The tiny CPU preset's relative backbone path, not written yet (run from an empty folder)."""
+    monkeypatch.setenv("HF_HUB_OFFLINE", "1")
+    monkeypatch.chdir(tmp_path)
+    with pytest.raises(VLMLoadError) as error:
+        DSVLAPolicy(tiny_config(tmp_path, vlm_model_name="outputs/tiny-qwen2_5_vl"))
+    message = str(error.value)
+    assert "there is no folder of that name" in message
+    assert "`lerobot-dsvla-tiny-backbone --output-dir outputs/tiny-qwen2_5_vl`" in message
+    assert "--policy.vlm_model_name=" in message

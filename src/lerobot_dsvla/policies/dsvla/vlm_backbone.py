@@ -39,17 +39,35 @@ def _torch_dtype(name: str) -> torch.dtype | str:
 
 def _load_error(model_name: str, err: Exception) -> VLMLoadError:
     offline = os.environ.get("HF_HUB_OFFLINE", "0") not in ("", "0", "false", "False")
-    where = (
-        "it is not a local folder and, with HF_HUB_OFFLINE set, only the local Hugging Face cache is searched"
-        if offline
-        else "it is not a local folder and could not be fetched from the Hugging Face Hub"
-    )
+    cause = f"({type(err).__name__}: {err})"
+    if Path(model_name).expanduser().exists():
+        return VLMLoadError(
+            f"Could not load the VLM from the folder {model_name!r} {cause}. It must hold a Hugging Face "
+            "image-text-to-text model and its processor (config.json, weights, tokenizer, preprocessor)."
+        )
+    from huggingface_hub.utils import HFValidationError, validate_repo_id
+
+    try:
+        validate_repo_id(model_name)
+        hub = (
+            "with HF_HUB_OFFLINE set, only the local Hugging Face cache was searched"
+            if offline
+            else "it could not be fetched from the Hugging Face Hub"
+        )
+        where = f"there is no folder of that name (from {Path.cwd()}), and as a Hub id {hub}"
+        download = (
+            f"; to use it as a Hub model offline, run `huggingface-cli download {model_name}` on a "
+            "connected machine and copy the cache (HF_HOME)"
+        )
+    except HFValidationError:
+        where, download = f"there is no folder of that name (from {Path.cwd()})", ""
     return VLMLoadError(
-        f"Could not load the VLM {model_name!r}: {where} ({type(err).__name__}: {err}). "
-        "Check the id (e.g. 'Qwen/Qwen2.5-VL-3B-Instruct'), or provide the model locally: download it "
-        f"on a connected machine with `huggingface-cli download {model_name}` and copy the cache "
-        "(HF_HOME), or pass a folder with --policy.vlm_model_name=/path/to/model. For an offline smoke "
-        "test, `lerobot-dsvla-tiny-backbone --output-dir DIR` writes a tiny random backbone."
+        f"Could not load the VLM {model_name!r}: {where} {cause}. If it is meant to be a local folder (as "
+        f"the tiny CPU preset's backbone), write it with `lerobot-dsvla-tiny-backbone --output-dir "
+        f"{model_name}`; to use another backbone, pass "
+        "--policy.vlm_model_name=/path/to/model (or a Hub id, e.g. Qwen/Qwen2.5-VL-3B-Instruct)"
+        + download
+        + "."
     )
 
 
