@@ -390,3 +390,21 @@ def test_missing_relative_backbone_points_to_the_tiny_backbone_tool(tmp_path, mo
     assert "there is no folder of that name" in message
     assert "`lerobot-dsvla-tiny-backbone --output-dir outputs/tiny-qwen2_5_vl`" in message
     assert "--policy.vlm_model_name=" in message
+
+
+def test_one_camera_is_one_warning_line(tmp_path, caplog):
+    import logging
+
+    config = tiny_config(tmp_path)
+    with caplog.at_level(logging.WARNING):
+        config.validate_features()
+    assert not caplog.records  # both LIBERO cameras: nothing to say
+    config.input_features.pop("observation.images.image2")
+    with caplog.at_level(logging.WARNING):
+        config.validate_features()
+    (record,) = caplog.records
+    assert record.levelno == logging.WARNING and "\n" not in record.getMessage()
+    assert (
+        "DS-VLA gets one camera (observation.images.image); the paper's setting uses two"
+        in record.getMessage()
+    )

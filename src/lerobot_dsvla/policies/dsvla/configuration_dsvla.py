@@ -7,12 +7,15 @@ plugin discovery stays fast.
 
 from __future__ import annotations
 
+import logging
 from dataclasses import dataclass, field
 
 from lerobot.configs import NormalizationMode, PreTrainedConfig
 from lerobot.configs.types import FeatureType
 from lerobot.optim import AdamWConfig, CosineDecayWithWarmupSchedulerConfig
 from lerobot.utils.constants import ACTION, OBS_IMAGES, OBS_STATE
+
+logger = logging.getLogger(__name__)
 
 HEAD_TYPES = ("dendritic", "lif", "mlp")
 COMPUTE_DTYPES = ("float32", "bfloat16")
@@ -294,6 +297,13 @@ class DSVLAConfig(PreTrainedConfig):
                 "DS-VLA needs at least one camera input (a feature of type VISUAL such as "
                 f"{LIBERO_CAMERAS[0]!r}); the input features are {sorted(self.input_features)}. "
                 "Map your camera keys with --rename_map if they are named differently."
+            )
+        if len(images) == 1:
+            logger.warning(
+                "DS-VLA gets one camera (%s); the paper's setting uses two (%s). If the dataset has a second "
+                "camera under another name, map it with --rename_map.",
+                images[0],
+                " and ".join(LIBERO_CAMERAS),
             )
         if OBS_STATE not in self.input_features:
             raise ValueError(
