@@ -74,8 +74,10 @@ def success_vs_difficulty_figure(averages: Mapping[str, Mapping[str, Rate]]) -> 
         return None
     fig = _figure(6, 4)
     ax = fig.subplots()
-    x = np.arange(len(levels))
-    for policy, by_level in sorted(averages.items()):
+    policies = sorted(averages)
+    for i, policy in enumerate(policies):
+        by_level = averages[policy]
+        x = np.arange(len(levels)) + 0.06 * (i - (len(policies) - 1) / 2)  # dodge: intervals stay apart
         y, lo, hi = _yerr([by_level.get(lv) for lv in levels])
         ax.errorbar(x, y, yerr=np.vstack([lo, hi]), marker="o", capsize=3, label=policy)
         for xi, yi in zip(x, y, strict=True):
@@ -83,10 +85,10 @@ def success_vs_difficulty_figure(averages: Mapping[str, Mapping[str, Rate]]) -> 
                 ax.annotate(
                     f"{yi:.1f}", (xi, yi), textcoords="offset points", xytext=(0, 6), ha="center", fontsize=8
                 )
-    ax.set_xticks(x, [lv.upper() if lv != "none" else "clean" for lv in levels])
+    ax.set_xticks(np.arange(len(levels)), [lv.upper() if lv != "none" else "clean" for lv in levels])
     ax.set_xlabel("perturbation difficulty")
     ax.set_ylabel("average success rate (%), 95% interval")
-    ax.set_ylim(0, 105)
+    ax.set_ylim(0, 108)
     ax.grid(alpha=0.3)
     ax.legend()
     return fig

@@ -430,8 +430,9 @@ def write_trajectories(stats: Mapping[tuple[str, str], TrajectoryStats], out: Pa
     )
     note = (
         "Successful episodes only, all suites pooled. Hor. = policy steps to success; Hz = 1000 / mean "
-        "loop ms; abs A / abs J = mean absolute first / second difference of the executed normalised "
-        "actions.\n\n"
+        "loop ms, executed actions per second of control loop (the paper's Table 4 prints 6.56 Hz beside "
+        "151.2 ms, which is not 1000 / 151.2 = 6.61); abs A / abs J = mean absolute first / second "
+        "difference of the executed normalised actions.\n\n"
     )
     (out / "trajectories.md").write_text("# Successful trajectories\n\n" + note + md, encoding="utf-8")
     return note + md
