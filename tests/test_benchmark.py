@@ -451,3 +451,27 @@ def test_override_run_states_the_applied_protocol_in_cells_records_and_report(tm
     tables = {p.name: p.read_text() for p in report.iterdir() if p.suffix in (".md", ".csv")}
     stating = [name for name, text in tables.items() if "0.05" in text and name != "report.md"]
     assert stating, f"no table of the report states the applied translation std 0.05: {sorted(tables)}"
+
+
+def test_launcher_names_a_truncated_weights_file_before_lerobot_builds_anything(tmp_path):
+    import torch
+    from safetensors.torch import save_file
+
+    from lerobot_dsvla.benchmark import eval_launcher
+
+    ckpt = tmp_path / "ckpt"
+    ckpt.mkdir()
+    (ckpt / "config.json").write_text(json.dumps({"type": "act"}))
+    weights = ckpt / "model.safetensors"
+    save_file({"a": torch.zeros(64), "b": torch.ones(64)}, str(weights))
+    eval_launcher.check_checkpoint(ckpt)  # complete: accepted
+    full = weights.read_bytes()
+    weights.write_bytes(full[:-10])
+    args = [f"--policy.path={ckpt}", "--env.type=libero_perturbed", "--env.task=libero_object"]
+    with pytest.raises(
+        SystemExit, match=rf"{weights} is truncated: {len(full) - 10} bytes, its header describes {len(full)}"
+    ):
+        eval_launcher.main(args)
+    weights.write_bytes(full[:20])
+    with pytest.raises(SystemExit, match=rf"{weights} is truncated: its header alone needs"):
+        eval_launcher.main(args)
