@@ -26,8 +26,8 @@ def test_quickstart_runs_end_to_end_and_resumes(tmp_path, libero_assets, capsys)
     data_marker = json.loads((out / "data" / ".complete.json").read_text())
     assert data_marker["action_noise"] == 0.3 and data_marker["n_saved"] == 2
     summary = json.loads((out / "report" / "summary.json").read_text())
-    assert set(summary) == {"dsvla_tiny", "scripted_expert"}
-    for policy in summary.values():
+    assert set(summary) == {"dsvla_tiny", "scripted_expert", "comparisons", "protocols"}
+    for policy in (summary["dsvla_tiny"], summary["scripted_expert"]):
         assert set(policy) == set(LEVELS)
         for level in LEVELS:
             cell = policy[level]["libero_object"]
