@@ -546,7 +546,9 @@ def test_report_states_the_applied_protocol(built, bench):
     )
 
 
-def _override_bench(root: Path, std_b: float = 0.05, seed_b: int = 0, seed: int | None = 1000) -> Path:
+def _override_bench(
+    root: Path, std_b: float = 0.05, seed_b: int = 0, seed: int | None = 1000, batch_b: int = 1
+) -> Path:
     """Two policies at d2 on one suite; policy b ran with --env.perturb_translation_std=std_b."""
     for policy, std in (("a", 0.05), ("b", std_b)):
         protocol = PERTURBATION_PRESETS["d2"].replace(
@@ -559,6 +561,9 @@ def _override_bench(root: Path, std_b: float = 0.05, seed_b: int = 0, seed: int 
         }
         if seed is None:
             del meta["seed"]
+        if policy == "b":  # as the benchmark writes it: the run's settings hold the batch size
+            del meta["batch_size"]
+            meta["settings"] = {"batch_size": batch_b}
         _write_cell(
             root / policy / "d2" / "libero_goal", meta, _eval_info("libero_goal", {0: [True, False, True]})
         )
@@ -585,6 +590,8 @@ def test_override_run_reports_its_std(tmp_path):
         ({"std_b": 0.01}, r"protocol differs \(translation_std: 0\.05 in a/d2, 0\.01 in b/d2\)"),
         ({"seed_b": 7}, r"perturbation_seed differs \(0 in a/d2, 7 in b/d2\)"),
         ({"seed": None}, r"reset_seed is not recorded for a/d2"),
+        # Several envs per task: autoresets shift LIBERO's initial-state counter, so it is unknown.
+        ({"batch_b": 2}, r"init_state is not recorded for b/d2"),
     ],
 )
 def test_unpaired_runs_are_reported_as_unpaired(tmp_path, changes, reason):

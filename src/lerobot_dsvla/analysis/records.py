@@ -294,7 +294,8 @@ def episode_outcomes(
 
     Episode ``i`` of a task (``eval_info.json``'s order) was reset with seed ``seed + i``
     (``cell.json``'s ``seed``, LeRobot's ``start_seed``). Its LIBERO initial state is index ``i``
-    when the cell ran one env per task (``batch_size`` 1, or records that all come from sub-env 0):
+    when the cell ran one env per task (``batch_size`` 1, at the top level of ``cell.json`` or in
+    its ``settings``, or records that all come from sub-env 0 and are all seeded):
     LeRobot's LIBERO env steps its initial-state index once per reset, and with several sub-envs
     Gymnasium's autoresets make that count depend on the policy. A record's own
     ``init_state_id``, when present, is used instead. The perturbation draw depends on the reset
@@ -302,8 +303,9 @@ def episode_outcomes(
     """
     if not per_task:
         return []
-    seed = meta.get("seed")
-    batch = meta.get("batch_size")
+    settings = meta.get("settings") if isinstance(meta.get("settings"), Mapping) else {}
+    seed = meta.get("seed", settings.get("seed"))
+    batch = meta.get("batch_size", settings.get("batch_size"))
     by_seed = {r.get("episode_key"): r for r in records if r.get("seeded")}
     single_env = batch == 1 or (
         batch is None
