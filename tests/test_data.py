@@ -4,9 +4,10 @@ items, and a missing FFmpeg costs one line, not a traceback wall."""
 from __future__ import annotations
 
 import logging
-import subprocess
+import re
 import sys
 
+import numpy as np
 import pytest
 import torch
 from lerobot.datasets import factory
@@ -141,69 +142,69 @@ def test_torchcodec_notice_names_the_missing_libraries_and_the_fix():
     assert "cannot be loaded: undefined symbol: foo." in torchcodec_notice("\nundefined symbol: foo\nmore")
 
 
-# torchcodec is made to fail as it does without FFmpeg: the dynamic loader cannot open libavutil.
-# Then a small video dataset is written and read back, as `lerobot-dsvla-record` and `lerobot-train`
-# do. Phase 1 (before the plugin) shows LeRobot's own output, phase 2 the plugin's.
-_NO_FFMPEG_SCRIPT = """
-import logging, sys
-import numpy as np
-import torch
+def _without_ffmpeg(monkeypatch: pytest.MonkeyPatch) -> None:
+    """Make torchcodec fail as it does without FFmpeg: the dynamic loader cannot open libavutil."""
+    avutil = {8: 60, 7: 59, 6: 58, 5: 57, 4: 56}  # FFmpeg major -> libavutil soname
+    load_library = torch.ops.load_library
 
-AVUTIL = {8: 60, 7: 59, 6: 58, 5: 57, 4: 56}
-load_library = torch.ops.load_library
+    def load(path: str) -> None:
+        match = re.search(r"libtorchcodec_\w+?(\d)\.so", str(path))
+        if match:
+            raise OSError(
+                f"libavutil.so.{avutil[int(match[1])]}: cannot open shared object file: No such file"
+            )
+        load_library(path)
 
-def without_ffmpeg(path):
-    name = str(path)
-    if "torchcodec" in name:
-        major = int(name.rsplit("core", 1)[1].split(".")[0]) if "core" in name else 8
-        raise OSError(f"libavutil.so.{AVUTIL[major]}: cannot open shared object file: No such file or directory")
-    return load_library(path)
-
-torch.ops.load_library = without_ffmpeg
-logging.basicConfig(level=logging.INFO, stream=sys.stderr, format="%(levelname)s %(message)s")
-from lerobot.utils.import_utils import get_safe_default_video_backend
-assert get_safe_default_video_backend() == "pyav"
-print("=== with the plugin ===", file=sys.stderr, flush=True)
-import lerobot_dsvla  # noqa: F401
-from lerobot.configs.default import DatasetConfig
-from lerobot.datasets.lerobot_dataset import LeRobotDataset
-
-backend = DatasetConfig(repo_id="local/video").video_backend
-features = {
-    "observation.images.image": {"dtype": "video", "shape": (32, 32, 3), "names": ["height", "width", "channels"]},
-    "action": {"dtype": "float32", "shape": (2,), "names": None},
-}
-dataset = LeRobotDataset.create("local/video", fps=10, features=features, root=sys.argv[1], use_videos=True)
-for t in range(6):
-    frame = np.full((32, 32, 3), 40 * t, dtype=np.uint8)
-    dataset.add_frame({"observation.images.image": frame, "action": np.zeros(2, np.float32), "task": "t"})
-dataset.save_episode()
-dataset.finalize()
-loaded = LeRobotDataset("local/video", root=sys.argv[1], video_backend=backend)
-image = loaded[3]["observation.images.image"]
-print("RESULT", backend, tuple(image.shape), round(float(image.float().mean()), 3))
-"""
+    monkeypatch.setattr(torch.ops, "load_library", load)
+    for name in [name for name in sys.modules if name.split(".")[0] == "torchcodec"]:
+        monkeypatch.delitem(sys.modules, name)  # restored after the test
 
 
-def test_missing_ffmpeg_is_one_line_and_videos_decode_with_pyav(tmp_path):
-    run = subprocess.run(
-        [sys.executable, "-c", _NO_FFMPEG_SCRIPT, str(tmp_path / "video")],
-        capture_output=True,
-        text=True,
-        timeout=300,
+def test_missing_ffmpeg_is_one_line_and_videos_decode_with_pyav(tmp_path, monkeypatch, caplog):
+    from lerobot.configs.default import DatasetConfig
+    from lerobot.utils.import_utils import get_safe_default_video_backend
+
+    _without_ffmpeg(monkeypatch)
+    logger = logging.getLogger("lerobot.utils.import_utils")
+    (notice,) = [f for f in logger.filters if isinstance(f, lerobot_dsvla.data.TorchcodecFallbackFilter)]
+    monkeypatch.setattr(notice, "reported", False)
+    caplog.set_level(logging.WARNING, logger="lerobot.utils.import_utils")
+
+    # LeRobot on its own logs the loader's traceback for every FFmpeg version it tried...
+    logger.removeFilter(notice)
+    try:
+        assert get_safe_default_video_backend() == "pyav"
+    finally:
+        logger.addFilter(notice)
+    assert caplog.text.count("Traceback") >= 5 and len(caplog.text.splitlines()) > 50
+    caplog.clear()
+
+    # ...and with the plugin, a video dataset written and read as `record` and `train` do it costs one
+    # line, once, for two backend choices (the training config's and the dataset's).
+    backend = DatasetConfig(repo_id="local/video").video_backend
+    features = {
+        "observation.images.image": {
+            "dtype": "video",
+            "shape": (32, 32, 3),
+            "names": ["height", "width", "channels"],
+        },
+        "action": {"dtype": "float32", "shape": (2,), "names": None},
+    }
+    dataset = LeRobotDataset.create(
+        "local/video", fps=10, features=features, root=tmp_path / "video", use_videos=True
     )
-    assert run.returncode == 0, run.stderr[-3000:]
-    lerobots_own, with_plugin = run.stderr.split("=== with the plugin ===")
-    # The simulated failure reproduces LeRobot's traceback wall...
-    assert lerobots_own.count("Traceback") >= 5 and len(lerobots_own.splitlines()) > 50
-    # ...which the plugin turns into one line, logged once for two backend choices.
-    torchcodec_lines = [line for line in with_plugin.splitlines() if "torchcodec" in line]
-    assert len(torchcodec_lines) == 1, with_plugin
-    assert "Traceback" not in with_plugin
-    assert "libavutil.so.60" in torchcodec_lines[0] and "apt-get install" in torchcodec_lines[0]
-    # LeRobot's PyAV fallback decodes the frame that was written (value 120 at t=3).
-    result = run.stdout.split("RESULT ")[1].split()
-    backend, mean = result[0], float(result[-1])
+    for t in range(6):
+        frame = np.full((32, 32, 3), 40 * t, dtype=np.uint8)
+        dataset.add_frame({"observation.images.image": frame, "action": np.zeros(2, np.float32), "task": "t"})
+    dataset.save_episode()
+    dataset.finalize()
+    (line,) = [r.getMessage() for r in caplog.records if "torchcodec" in r.getMessage()]
+    assert "Traceback" not in caplog.text and "\n" not in line
+    assert "libavutil.so.60" in line and "PyAV" in line and "apt-get install libavutil57" in line
+
+    # LeRobot's PyAV fallback decodes the frame that was written (value 120 at t = 3).
     assert backend == "pyav"
-    assert "(3, 32, 32)" in run.stdout
-    assert abs(mean - 120 / 255) < 0.02
+    image = LeRobotDataset("local/video", root=tmp_path / "video", video_backend=backend)[3]
+    image = image["observation.images.image"]
+    assert image.shape == (3, 32, 32)
+    assert abs(float(image.float().mean()) - 120 / 255) < 0.02
