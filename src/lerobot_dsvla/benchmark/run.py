@@ -731,12 +731,22 @@ def _csv(text: str) -> list[str]:
     return [t.strip() for t in text.split(",") if t.strip()]
 
 
+class _HelpFormatter(argparse.ArgumentDefaultsHelpFormatter):
+    """Appends "(default: X)" where X says something (not for None, False, [] or required options)."""
+
+    def _get_help_string(self, action: argparse.Action) -> str | None:
+        help_text = action.help or ""
+        if action.required or action.default in (None, False, []) or "default" in help_text:
+            return help_text
+        return super()._get_help_string(action)
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="lerobot-dsvla-benchmark",
         description="Evaluate LeRobot policies on LIBERO suites under the action-perturbation levels "
         "(one lerobot-eval run per policy x level x suite), resumably and shardably.",
-        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+        formatter_class=_HelpFormatter,
     )
     parser.add_argument(
         "--policy",
@@ -770,7 +780,7 @@ def build_parser() -> argparse.ArgumentParser:
         "--task-ids",
         type=lambda s: [int(t) for t in _csv(s)],
         default=None,
-        help="Restrict every suite to these comma-separated task ids (default None: all 10).",
+        help="Restrict every suite to these comma-separated task ids (default: all 10).",
     )
     parser.add_argument(
         "--shard", type=_parse_shard, default="0/1", help="K/N: this job's share of the tasks."
@@ -789,12 +799,12 @@ def build_parser() -> argparse.ArgumentParser:
         "--episode-length",
         type=int,
         default=None,
-        help="Horizon in policy steps for every suite (default None: the paper's, "
+        help="Horizon in policy steps for every suite (default: the paper's, "
         + ", ".join(f"{s} {h}" for s, h in PAPER_HORIZONS.items())
         + ").",
     )
     parser.add_argument(
-        "--device", default=None, help="Policy device (cpu, cuda, ...; default: the checkpoint's)."
+        "--device", default=None, help="Policy device: cpu, cuda, ... (default: the checkpoint's)."
     )
     parser.add_argument("--seed", type=int, default=1000, help="Evaluation seed (episode i uses seed + i).")
     parser.add_argument("--assets-dir", default=None, help="Local LIBERO assets folder.")
