@@ -402,7 +402,9 @@ def test_protocol_validation(kwargs, match):
 
 
 def test_unknown_level():
-    with pytest.raises(ValueError, match=r"Unknown perturbation level 'd4'; valid levels are none, d1, d1_printed, d2, d3\."):
+    with pytest.raises(
+        ValueError, match=r"Unknown perturbation level 'd4'; valid levels are none, d1, d1_printed, d2, d3\."
+    ):
         PerturbationProtocol.from_level("d4")
     with pytest.raises(ValueError, match=r"Unknown perturbation level 'hard'"):
         ActionPerturbationWrapper(RecordingEnv(), "hard")
