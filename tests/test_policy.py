@@ -408,3 +408,100 @@ def test_one_camera_is_one_warning_line(tmp_path, caplog):
         "DS-VLA gets one camera (observation.images.image); the paper's setting uses two"
         in record.getMessage()
     )
+
+
+# ---- any LeRobot dataset, not only LIBERO ------------------------------------------------------
+
+
+def write_so100_like_dataset(root, n_episodes: int = 2, length: int = 20):
+    """An SO-100-shaped dataset: 6 joint positions as state and action, one 32x32 camera."""
+    import numpy as np
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    joints = ["shoulder_pan", "shoulder_lift", "elbow_flex", "wrist_flex", "wrist_roll", "gripper"]
+    dataset = LeRobotDataset.create(
+        repo_id="local/so100_like", fps=30, root=root, robot_type="so100", use_videos=False,
+        features={
+            "observation.images.front": {"dtype": "image", "shape": (32, 32, 3), "names": ["height", "width", "channel"]},
+            "observation.state": {"dtype": "float32", "shape": (6,), "names": joints},
+            "action": {"dtype": "float32", "shape": (6,), "names": joints},
+        },
+    )  # fmt: skip
+    rng = np.random.default_rng(0)
+    for _ in range(n_episodes):
+        state = rng.normal(size=6).astype(np.float32)
+        for _ in range(length):
+            action = (state + rng.normal(scale=0.1, size=6)).astype(np.float32)
+            dataset.add_frame(
+                {
+                    "observation.images.front": rng.integers(0, 255, (32, 32, 3), dtype=np.uint8),
+                    "observation.state": state,
+                    "action": action,
+                    "task": "pick up the cube",
+                }
+            )
+            state = action
+        dataset.save_episode()
+    dataset.finalize()
+    return root
+
+
+def test_so100_shaped_dataset_trains_saves_loads_and_acts(backbone, tmp_path):
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset, LeRobotDatasetMetadata
+    from lerobot.policies.factory import make_policy, make_pre_post_processors
+
+    root = write_so100_like_dataset(tmp_path / "so100")
+    meta = LeRobotDatasetMetadata("local/so100_like", root=root)
+    config = DSVLAConfig(
+        vlm_model_name=str(backbone), vlm_layers=[-1], device="cpu", push_to_hub=False, image_size=56,
+        query_dim=32, query_num_heads=4, gru_hidden_size=16, film_proj_dim=16, head_hidden_size=48,
+    )  # fmt: skip
+    torch.manual_seed(0)
+    policy = make_policy(config, ds_meta=meta)
+    assert policy.config.action_dim == 6 and policy.config.state_dim == 6
+    assert policy.config.resolved_gripper_dim is None  # 6 joint positions: no binary gripper
+    pre, post = make_pre_post_processors(policy.config, dataset_stats=meta.stats)
+    assert not any(type(s).__name__ == "BinarizeGripperStep" for s in post.steps)
+
+    delta = {"observation.state": [i / 30 for i in range(-15, 1)], "action": [i / 30 for i in range(8)]}
+    dataset = LeRobotDataset("local/so100_like", root=root, delta_timestamps=delta)
+    batch = pre(torch.utils.data.default_collate([dataset[5], dataset[30]]))
+    loss, _ = policy.forward(batch)
+    loss.backward()
+    assert torch.isfinite(loss)
+
+    policy.save_pretrained(tmp_path / "ckpt")
+    loaded = DSVLAPolicy.from_pretrained(tmp_path / "ckpt")
+    obs = {"observation.images.front": torch.rand(3, 32, 32), "observation.state": torch.zeros(6),
+           "task": "pick up the cube"}  # fmt: skip
+    policy.reset()
+    loaded.reset()
+    action = post(loaded.select_action(pre(dict(obs))))
+    assert action.shape == (1, 6)
+    torch.testing.assert_close(action, post(policy.select_action(pre(dict(obs)))))
+
+
+def test_explicit_gripper_dim_outside_the_action_is_a_clear_error(backbone):
+    from lerobot.configs.types import FeatureType, PolicyFeature
+
+    config = tiny_config(backbone, gripper_dim=6)
+    config.output_features = {"action": PolicyFeature(FeatureType.ACTION, (6,))}
+    with pytest.raises(ValueError, match=r"gripper_dim=6 is outside the action's 6 dims.*leave it unset"):
+        config.validate_features()
+
+
+def test_integrate_update_leaves_the_gripper_out_and_fits_any_dims():
+    states = torch.randn(1, 4, 6)
+    actions = torch.randn(1, 2, 6)
+    new = update_state_history(actions, states, "integrate", gain=1.0, gripper_dim=None)
+    torch.testing.assert_close(new[:, -1], states[:, -1] + actions.sum(dim=1))
+    short = update_state_history(torch.randn(1, 2, 7), torch.randn(1, 4, 3), "overwrite")
+    assert short.shape == (1, 4, 3)
+
+
+def test_policy_package_exports_lerobot_names():
+    from lerobot_dsvla.policies import dsvla
+
+    assert {"DSVLAConfig", "DSVLAPolicy", "make_dsvla_pre_post_processors"} <= set(dsvla.__all__)
+    assert dsvla.DSVLAPolicy is DSVLAPolicy
+    assert callable(dsvla.make_dsvla_pre_post_processors)

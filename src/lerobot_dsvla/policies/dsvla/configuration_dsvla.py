@@ -26,6 +26,8 @@ ROUND_TARGETS = ("same", "consecutive")
 DEFAULT_VLM_LAYERS = (-6, -5, -4, -3, -2)
 DEFAULT_VLM = "Qwen/Qwen2.5-VL-3B-Instruct"
 LIBERO_CAMERAS = (f"{OBS_IMAGES}.image", f"{OBS_IMAGES}.image2")
+LIBERO_ACTION_DIM = 7
+LIBERO_GRIPPER_DIM = 6
 
 
 @PreTrainedConfig.register_subclass("dsvla")
@@ -94,8 +96,11 @@ class DSVLAConfig(PreTrainedConfig):
             ``"consecutive"`` (NeuroVLA's public code): round ``r`` regresses actions
             ``r * chunk_size .. (r + 1) * chunk_size - 1`` of a ``chunk_size * n_rounds`` label, and
             the policy outputs all rounds' chunks back to back.
-        binarize_gripper: Snap the de-normalised gripper command to -1 / +1 (LIBERO's convention).
-        gripper_dim: Index of the gripper command in the action.
+        binarize_gripper: Snap the de-normalised gripper command to -1 / +1 (LIBERO's convention),
+            when the action has a gripper dim.
+        gripper_dim: Index of the binary gripper command in the action. None (the default) derives it
+            from the features: the last dim of a 7-d action (LIBERO's x, y, z, roll, pitch, yaw,
+            gripper), no gripper dim otherwise (e.g. an SO-100's 6 joint positions).
         record_dynamics_dir: If set, rollouts write the head's per-step firing rates, gate values and
             branch-state magnitudes there (see ``dynamics_recorder``).
         optimizer_lr: Learning rate of everything but the VLM.
@@ -158,7 +163,7 @@ class DSVLAConfig(PreTrainedConfig):
 
     # Action post-processing.
     binarize_gripper: bool = True
-    gripper_dim: int = 6
+    gripper_dim: int | None = None
 
     # Analysis: per-step head dynamics written during rollouts (None records nothing).
     record_dynamics_dir: str | None = None
@@ -314,26 +319,30 @@ class DSVLAConfig(PreTrainedConfig):
             raise ValueError(
                 f"DS-VLA needs an {ACTION!r} output feature; got {sorted(self.output_features)}."
             )
-        state_dim = self.input_features[OBS_STATE].shape[-1]
-        action_dim = self.output_features[ACTION].shape[-1]
-        if self.state_update == "overwrite" and state_dim < action_dim:
+        action_dim = self.action_dim
+        if self.gripper_dim is not None and not 0 <= self.gripper_dim < action_dim:
             raise ValueError(
-                f"state_update='overwrite' writes the {action_dim} action dims into the first state dims "
-                f"(keeping the rest), so it needs state_dim >= action_dim; got state_dim={state_dim}, "
-                f"action_dim={action_dim}. Use --policy.state_update=integrate or a larger state."
+                f"gripper_dim={self.gripper_dim} is outside the action's {action_dim} dims. Set "
+                "--policy.gripper_dim to the index of a binary gripper command, or leave it unset (None) "
+                "to derive it from the features."
             )
-        if not 0 <= self.gripper_dim < action_dim:
-            raise ValueError(f"gripper_dim={self.gripper_dim} is outside the action's {action_dim} dims.")
 
     @property
     def camera_keys(self) -> list[str]:
         """Camera feature keys in a fixed order (LIBERO's agent view first, then the wrist)."""
-        return sorted(k for k, f in self.input_features.items() if f.type is FeatureType.VISUAL)
+        return sorted(self.image_features)
 
     @property
     def state_dim(self) -> int:
-        return self.input_features[OBS_STATE].shape[-1]
+        return self.robot_state_feature.shape[-1]
 
     @property
     def action_dim(self) -> int:
-        return self.output_features[ACTION].shape[-1]
+        return self.action_feature.shape[-1]
+
+    @property
+    def resolved_gripper_dim(self) -> int | None:
+        """The gripper dim in use: ``gripper_dim`` if set, else 6 for a 7-d action, else None."""
+        if self.gripper_dim is not None:
+            return self.gripper_dim
+        return LIBERO_GRIPPER_DIM if self.action_dim == LIBERO_ACTION_DIM else None

@@ -37,7 +37,9 @@ BUNDLED_VLM_DIR = "vlm"
 ACTION_PAD_KEY = f"{ACTION}_is_pad"
 
 
-def update_state_history(actions: Tensor, states: Tensor, mode: str, gain: float = 1.0) -> Tensor:
+def update_state_history(
+    actions: Tensor, states: Tensor, mode: str, gain: float = 1.0, gripper_dim: int | None = 6
+) -> Tensor:
     """The state update ``U`` between prediction rounds.
 
     Args:
@@ -47,8 +49,11 @@ def update_state_history(actions: Tensor, states: Tensor, mode: str, gain: float
             hold the actions in dims ``0..A-1``; the dims past the action's (LIBERO: the second
             gripper finger, dim 7) keep their old values in every row.
             ``"integrate"``: the history shifted by ``T`` with predicted rows appended, each the last
-            state plus ``gain`` times the running sum of the non-gripper action dims.
+            state plus ``gain`` times the running sum of the action dims (the gripper's excepted) in
+            the first ``min(A, S)`` state dims.
         gain: Scale of the ``integrate`` update.
+        gripper_dim: Action dim the ``integrate`` update leaves out (None: none). Any state and
+            action sizes work: the modes touch the first ``min(A, S)`` dims and keep the rest.
 
     Returns:
         The next round's history ``[B, H, S]``.
@@ -63,9 +68,9 @@ def update_state_history(actions: Tensor, states: Tensor, mode: str, gain: float
         new[:, :, dims:] = states[:, :, dims:]
         return new
     if mode == "integrate":
-        dims = min(action_dim - 1, state_dim)
+        dims = [d for d in range(min(action_dim, state_dim)) if d != gripper_dim]
         last = states[:, -1:, :].expand(batch, chunk, state_dim).clone()
-        last[..., :dims] = last[..., :dims] + gain * torch.cumsum(actions[..., :dims].to(states.dtype), dim=1)
+        last[..., dims] = last[..., dims] + gain * torch.cumsum(actions[..., dims].to(states.dtype), dim=1)
         return torch.cat([states, last], dim=1)[:, -horizon:]
     raise ValueError(f"Unknown state_update {mode!r}; use 'overwrite' or 'integrate'.")
 
@@ -132,7 +137,11 @@ class DSVLAModel(nn.Module):
                 # Round r + 1 conditions on round r's chunk as data, not as a gradient path, in line
                 # with the TBPTT cut of the neuron states at the same boundary.
                 states = update_state_history(
-                    out.actions.detach(), states, self.config.state_update, self.config.integrate_gain
+                    out.actions.detach(),
+                    states,
+                    self.config.state_update,
+                    self.config.integrate_gain,
+                    self.config.resolved_gripper_dim,
                 )
         return chunks, dynamics
 
@@ -413,7 +422,8 @@ class DSVLAPolicy(PreTrainedPolicy):
         if states.shape[-1] != self.config.state_dim:
             raise ValueError(
                 f"{OBS_STATE} has {states.shape[-1]} dims but the policy was built for {self.config.state_dim} "
-                "(LeRobot's LIBERO state: eef position 3, axis-angle 3, gripper 2)."
+                "(the state feature of its training data; LeRobot's LIBERO state is 8-d: eef position 3, "
+                "axis-angle 3, gripper 2)."
             )
         if states.ndim == 2:
             states = states.unsqueeze(1)

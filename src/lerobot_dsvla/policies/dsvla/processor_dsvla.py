@@ -80,7 +80,8 @@ def make_dsvla_pre_post_processors(
     steps = make_default_policy_processor_steps(config, dataset_stats)
     input_steps = [steps.rename_observations, steps.add_batch_dim, steps.to_device, steps.normalize]
     output_steps: list[Any] = [steps.unnormalize]
-    if config.binarize_gripper:
-        output_steps.append(BinarizeGripperStep(gripper_dim=config.gripper_dim))
+    gripper_dim = config.resolved_gripper_dim
+    if config.binarize_gripper and gripper_dim is not None:
+        output_steps.append(BinarizeGripperStep(gripper_dim=gripper_dim))
     output_steps.append(steps.to_cpu)
     return make_policy_processor_pipelines(input_steps=input_steps, output_steps=output_steps)
