@@ -25,6 +25,7 @@ import torch
 from torch import Tensor, nn
 
 from lerobot_dsvla.neurons.dhlif import DHLIFLayer, DHLIFState
+from lerobot_dsvla.policies.dsvla.configuration_dsvla import HEAD_TYPES
 
 if TYPE_CHECKING:
     from lerobot_dsvla.policies.dsvla.configuration_dsvla import DSVLAConfig
@@ -39,7 +40,7 @@ __all__ = [
     "build_action_head_from_config",
 ]
 
-ACTION_HEAD_TYPES: tuple[str, ...] = ("dendritic", "lif", "mlp")
+ACTION_HEAD_TYPES: tuple[str, ...] = HEAD_TYPES  # One list of head types: the config's.
 
 
 class HeadState(NamedTuple):
