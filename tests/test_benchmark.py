@@ -183,7 +183,7 @@ def test_eval_arguments_drive_libero_perturbed(tmp_path):
         "--env.type=libero_perturbed", "--env.task=libero_goal", "--env.task_ids=[2,5]", "--env.perturb=none",
         "--env.observation_height=128", f"--env.record_dir={cell.folder}", "--eval.n_episodes=3",
         "--eval.use_async_envs=false", f"--policy.path={ckpt}", "--policy.device=cpu",
-        "--env.episode_length=100", f"--policy.record_dynamics_dir={cell.folder}", "--env.hard_reset=false",
+        "--env.episode_length=100", f"--dsvla.dynamics_dir={cell.folder}", "--env.hard_reset=false",
     ):  # fmt: skip
         assert expected in args, expected
     expert_cell = [c for c in plan_cells(cfg) if c.policy.is_expert][0]

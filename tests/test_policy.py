@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import json
+
 import pytest
 import torch
 
@@ -505,3 +507,46 @@ def test_policy_package_exports_lerobot_names():
     assert {"DSVLAConfig", "DSVLAPolicy", "make_dsvla_pre_post_processors"} <= set(dsvla.__all__)
     assert dsvla.DSVLAPolicy is DSVLAPolicy
     assert callable(dsvla.make_dsvla_pre_post_processors)
+
+
+def test_dynamics_hook_receives_each_prediction_and_the_recorder_writes_it(backbone, tmp_path):
+    from lerobot_dsvla.benchmark.dynamics_recorder import DynamicsRecorder
+
+    torch.manual_seed(0)
+    policy = DSVLAPolicy(tiny_config(backbone, n_action_steps=2))
+    assert not policy.record_dynamics
+
+    class Collect:
+        def __init__(self):
+            self.episodes, self.steps = 0, []
+
+        def start_episode(self):
+            self.episodes += 1
+
+        def add(self, step, dynamics):
+            self.steps.append((step, sorted(dynamics)))
+
+    collect = Collect()
+    handle = policy.register_dynamics_hook(collect)
+    recorder = DynamicsRecorder(tmp_path)
+    policy.register_dynamics_hook(recorder)
+    assert policy.record_dynamics
+    batch = random_batch(batch_size=1)
+    policy.reset()
+    for step in range(4):
+        policy.select_action(observation(batch, step))
+    policy.reset()  # ends the episode: the recorder writes it
+    assert collect.episodes == 2
+    assert [s for s, _ in collect.steps] == [0, 2]  # one prediction per 2 executed actions
+    assert collect.steps[0][1] == ["dendrite_abs_mean", "firing_rate", "gate_mean", "membrane_abs_mean"]
+    rows = [json.loads(line) for line in next(tmp_path.glob("dynamics-pid*.jsonl")).read_text().splitlines()]
+    assert len(rows) == 1 and rows[0]["steps"] == [0, 2] and rows[0]["episode"] == 0
+    assert len(rows[0]["firing_rate"]) == 2 and len(rows[0]["firing_rate"][0]) == 3  # steps x layers
+    handle.remove()
+    recorder_handle_count = len(policy._dynamics_hooks)
+    assert recorder_handle_count == 1
+
+
+def test_record_dynamics_dir_points_to_the_hook():
+    with pytest.raises(ValueError, match="register_dynamics_hook"):
+        DSVLAConfig(record_dynamics_dir="somewhere")

@@ -7,6 +7,10 @@ gets its ``predict_action_chunk`` (and, for policies that do not route through i
 :mod:`lerobot_dsvla.envs.timing`, where the episode recorder picks it up. Nothing else of
 the loop changes, so any LeRobot policy is measured the same way.
 
+``--dsvla.dynamics_dir=DIR`` (read here, not passed on) attaches a
+:class:`~lerobot_dsvla.benchmark.dynamics_recorder.DynamicsRecorder` to a DS-VLA policy, which then
+writes its head's per-step dynamics to ``DIR``.
+
 Before LeRobot builds anything, a local ``--policy.path`` is checked (:func:`check_checkpoint`):
 LeRobot builds the envs before it loads the weights, so a truncated ``model.safetensors`` would
 otherwise fail only after the simulator is up, with a message that does not name the file.
@@ -28,6 +32,7 @@ from lerobot_dsvla.envs import timing
 _state = threading.local()
 
 WEIGHTS_FILE = "model.safetensors"
+DYNAMICS_FLAG = "--dsvla.dynamics_dir="
 CONFIG_FILE = "config.json"
 
 
@@ -160,6 +165,8 @@ def main(argv: list[str] | None = None) -> None:
             broken (see :func:`check_checkpoint`).
     """
     args = list(sys.argv[1:] if argv is None else argv)
+    dynamics_dirs = [a.split("=", 1)[1] for a in args if a.startswith(DYNAMICS_FLAG)]
+    args = [a for a in args if not a.startswith(DYNAMICS_FLAG)]
     path = _policy_path(args)
     if path is not None and Path(path).is_dir():
         try:
@@ -173,11 +180,15 @@ def main(argv: list[str] | None = None) -> None:
 
     @functools.wraps(original)
     def make_timed_policy(*args: Any, **kwargs: Any) -> Any:
-        return instrument_policy(original(*args, **kwargs))
+        policy = instrument_policy(original(*args, **kwargs))
+        if dynamics_dirs and hasattr(policy, "register_dynamics_hook"):
+            from lerobot_dsvla.benchmark.dynamics_recorder import DynamicsRecorder
+
+            policy.register_dynamics_hook(DynamicsRecorder(dynamics_dirs[-1]))
+        return policy
 
     lerobot_eval.make_policy = make_timed_policy
-    if argv is not None:
-        sys.argv = [sys.argv[0], *argv]
+    sys.argv = [sys.argv[0], *args]
     lerobot_eval.main()
 
 

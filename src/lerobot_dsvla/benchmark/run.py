@@ -443,7 +443,7 @@ def eval_arguments(config: BenchmarkConfig, cell: Cell) -> list[str]:
         if config.device is not None:
             args.append(f"--policy.device={config.device}")
         if config.record_dynamics and cell.policy.info().get("type") == "dsvla":
-            args.append(f"--policy.record_dynamics_dir={cell.folder}")
+            args.append(f"--dsvla.dynamics_dir={cell.folder}")
     return [*args, *config.extra_eval_args]
 
 

@@ -101,8 +101,9 @@ class DSVLAConfig(PreTrainedConfig):
         gripper_dim: Index of the binary gripper command in the action. None (the default) derives it
             from the features: the last dim of a 7-d action (LIBERO's x, y, z, roll, pitch, yaw,
             gripper), no gripper dim otherwise (e.g. an SO-100's 6 joint positions).
-        record_dynamics_dir: If set, rollouts write the head's per-step firing rates, gate values and
-            branch-state magnitudes there (see ``dynamics_recorder``).
+        record_dynamics_dir: Kept so that configs saved by lerobot-dsvla 0.1 load; must stay None. The
+            head's dynamics are recorded by a hook the benchmark attaches
+            (``lerobot-dsvla-benchmark --record-dynamics``; ``DSVLAPolicy.register_dynamics_hook``).
         optimizer_lr: Learning rate of everything but the VLM.
         optimizer_lr_vlm: Learning rate of the VLM (when it trains).
     """
@@ -198,6 +199,13 @@ class DSVLAConfig(PreTrainedConfig):
                 f"outputs: chunk_size={self.chunk_size}"
                 + (f" x n_rounds={self.n_rounds}" if self.round_targets == "consecutive" else "")
                 + f"), got {self.n_action_steps}."
+            )
+        if self.record_dynamics_dir is not None:
+            raise ValueError(
+                "policy.record_dynamics_dir is no longer read: the head's dynamics are recorded by a hook "
+                "that the benchmark attaches. Use `lerobot-dsvla-benchmark --record-dynamics`, or "
+                "`python -m lerobot_dsvla.benchmark.eval_launcher --dsvla.dynamics_dir=DIR <lerobot-eval "
+                "arguments>`, or call DSVLAPolicy.register_dynamics_hook from Python."
             )
         if self.temporal_ensemble_coeff is not None and self.n_action_steps != 1:
             raise ValueError(

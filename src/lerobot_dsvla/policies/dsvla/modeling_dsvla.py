@@ -17,7 +17,7 @@ Use through LeRobot's CLIs (``lerobot-train --policy.type=dsvla``,
 import os
 from collections import deque
 from pathlib import Path
-from typing import Any
+from typing import Any, Protocol
 
 import torch
 from lerobot.configs import PreTrainedConfig
@@ -29,11 +29,31 @@ from torch import Tensor, nn
 
 from lerobot_dsvla.policies.dsvla.action_heads import HeadState, build_action_head_from_config
 from lerobot_dsvla.policies.dsvla.configuration_dsvla import DSVLAConfig
-from lerobot_dsvla.policies.dsvla.dynamics_recorder import DynamicsRecorder
 from lerobot_dsvla.policies.dsvla.fusion import ActionQueryExtractor, GatedFiLM, StateHistoryEncoder
 from lerobot_dsvla.policies.dsvla.vlm_backbone import VLMBackbone, load_vlm, save_vlm_files
 
 BUNDLED_VLM_DIR = "vlm"
+
+
+class DynamicsHook(Protocol):
+    """Receives the head's per-step diagnostics during rollouts (see ``register_dynamics_hook``)."""
+
+    def start_episode(self) -> None:
+        """Called by ``reset``: a new episode starts."""
+
+    def add(self, step: int, dynamics: dict[str, Tensor]) -> None:
+        """Called after each prediction with its policy step and the final round's dynamics."""
+
+
+class _HookHandle:
+    def __init__(self, hooks: list[DynamicsHook], hook: DynamicsHook) -> None:
+        self._hooks, self._hook = hooks, hook
+
+    def remove(self) -> None:
+        if self._hook in self._hooks:
+            self._hooks.remove(self._hook)
+
+
 ACTION_PAD_KEY = f"{ACTION}_is_pad"
 
 
@@ -181,12 +201,30 @@ class DSVLAPolicy(PreTrainedPolicy):
             image_backend=config.vlm_image_backend,
         )
         self.model = DSVLAModel(config, vlm, processor)
-        self.dynamics_recorder = (
-            DynamicsRecorder(config.record_dynamics_dir) if config.record_dynamics_dir else None
-        )
-        self.record_dynamics = self.dynamics_recorder is not None
+        self._dynamics_hooks: list[DynamicsHook] = []
         self.last_dynamics: list[dict[str, Tensor]] = []
         self.reset()
+
+    # ---- analysis hooks ----------------------------------------------------------------------
+
+    def register_dynamics_hook(self, hook: DynamicsHook) -> _HookHandle:
+        """Have ``hook`` receive the head's per-step dynamics during rollouts.
+
+        While a hook is registered, predictions also compute the head's diagnostics (firing rates,
+        gate values, branch-state magnitudes); ``reset`` calls ``hook.start_episode()`` and each
+        prediction ``hook.add(step, dynamics)``. The benchmark attaches
+        :class:`lerobot_dsvla.benchmark.dynamics_recorder.DynamicsRecorder` this way.
+
+        Returns:
+            A handle whose ``remove()`` detaches the hook.
+        """
+        self._dynamics_hooks.append(hook)
+        return _HookHandle(self._dynamics_hooks, hook)
+
+    @property
+    def record_dynamics(self) -> bool:
+        """Whether predictions compute the head's diagnostics (a dynamics hook is registered)."""
+        return bool(getattr(self, "_dynamics_hooks", None))
 
     # ---- checkpoints ----------------------------------------------------------------------
 
@@ -337,8 +375,8 @@ class DSVLAPolicy(PreTrainedPolicy):
             else None
         )
         self._episode_step = 0
-        if getattr(self, "dynamics_recorder", None) is not None:
-            self.dynamics_recorder.start_episode()
+        for hook in getattr(self, "_dynamics_hooks", ()):
+            hook.start_episode()
 
     @torch.no_grad()
     def predict_action_chunk(self, batch: dict[str, Any]) -> Tensor:
@@ -387,8 +425,8 @@ class DSVLAPolicy(PreTrainedPolicy):
         history = dict(batch)
         history[OBS_STATE] = torch.stack(list(self._queues[OBS_STATE]), dim=1)
         chunk = self.predict_action_chunk(history)
-        if self.dynamics_recorder is not None:
-            self.dynamics_recorder.add(self._episode_step, self.last_dynamics[-1])
+        for hook in self._dynamics_hooks:
+            hook.add(self._episode_step, self.last_dynamics[-1])
         return chunk
 
     # ---- inputs -----------------------------------------------------------------------------

@@ -1,11 +1,14 @@
 """Per-step neural dynamics of the action head during rollouts, written as JSON lines.
 
-With ``--policy.record_dynamics_dir=DIR`` the policy records, at every prediction, the final
-round's per-layer firing rate, mean inhibitory-gate value and mean absolute dendritic state
-(averaged over the round's internal steps and the layer's neurons), indexed by the policy step of
-the episode, so they line up with the perturbation window of the episode records. One line per
-episode and batch element goes to ``DIR/dynamics-pid<pid>.jsonl``; ``lerobot-dsvla-report`` plots
-them (``lerobot_dsvla.analysis.dynamics``).
+A :class:`DynamicsRecorder` is a dynamics hook of the DS-VLA policy
+(``DSVLAPolicy.register_dynamics_hook``): the benchmark attaches one to the policy that
+``lerobot-eval`` builds (``lerobot-dsvla-benchmark --record-dynamics``; the eval launcher's
+``--dsvla.dynamics_dir=DIR``), so the policy itself does no file I/O. At every prediction it keeps
+the final round's per-layer firing rate, mean inhibitory-gate value and mean absolute dendritic
+state (averaged over the round's internal steps and the layer's neurons), indexed by the policy
+step of the episode, so they line up with the perturbation window of the episode records. One line
+per episode and batch element goes to ``DIR/dynamics-pid<pid>.jsonl``; ``lerobot-dsvla-report``
+plots them (``lerobot_dsvla.analysis.dynamics``).
 """
 
 from __future__ import annotations
