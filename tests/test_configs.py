@@ -10,11 +10,12 @@ from lerobot.configs.default import EvalConfig
 
 from lerobot_dsvla import DSVLAConfig
 from lerobot_dsvla.envs.configs import LiberoPerturbedEnvConfig
+from lerobot_dsvla.envs.perturbation import PERTURBATION_LEVELS
 
 REPO = Path(__file__).resolve().parents[1]
 
 
-@pytest.mark.parametrize("level", ["none", "d1", "d2", "d3"])
+@pytest.mark.parametrize("level", PERTURBATION_LEVELS)
 def test_env_presets(level):
     data = json.loads((REPO / f"configs/env/libero_perturbed_{level}.json").read_text())
     env = dict(data["env"])

@@ -25,12 +25,11 @@ from pathlib import Path
 from typing import Any
 
 from lerobot_dsvla.analysis.stats import EpisodeOutcome
-from lerobot_dsvla.envs import perturbation as _perturbation
-from lerobot_dsvla.envs.perturbation import PERTURBATION_PRESETS, PerturbationProtocol
+from lerobot_dsvla.envs.perturbation import PERTURBATION_LEVELS, PERTURBATION_PRESETS, PerturbationProtocol
 
 logger = logging.getLogger(__name__)
 
-LEVELS: tuple[str, ...] = tuple(getattr(_perturbation, "PERTURBATION_LEVELS", PERTURBATION_PRESETS))
+LEVELS: tuple[str, ...] = PERTURBATION_LEVELS
 """Perturbation levels in order of difficulty (the env's own list)."""
 
 CELL_OUTPUT_FILES: tuple[str, ...] = ("eval_info.json", "eval.log", "episodes*.jsonl", "dynamics*.jsonl")

@@ -31,6 +31,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from lerobot_dsvla.envs.perturbation import DEFAULT_LEVELS
 from lerobot_dsvla.presets import tiny_cpu_policy
 
 logger = logging.getLogger(__name__)
@@ -55,7 +56,7 @@ class QuickstartConfig:
     train_steps: int = 2000
     batch_size: int = 16
     eval_episodes: int = 5
-    levels: list[str] = field(default_factory=lambda: ["none", "d1", "d2", "d3"])
+    levels: list[str] = field(default_factory=lambda: list(DEFAULT_LEVELS))
     episode_length: int | None = None
     include_expert: bool = True
     torch_threads: int = 1

@@ -36,6 +36,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from lerobot_dsvla.envs.perturbation import DEFAULT_LEVELS
 from lerobot_dsvla.tools.quickstart import (
     DONE_MARKER,
     TINY_CPU_POLICY,
@@ -95,7 +96,7 @@ class StudyConfig:
     train_steps: int = 2000
     batch_size: int = 16
     eval_episodes: int = 20
-    levels: list[str] = field(default_factory=lambda: ["none", "d1", "d2", "d3"])
+    levels: list[str] = field(default_factory=lambda: list(DEFAULT_LEVELS))
     image_size: int = 64
     episode_length: int | None = None
     jobs: int = field(default_factory=lambda: min(2, os.cpu_count() or 1))
