@@ -15,11 +15,6 @@ from tests.helpers import libero_policy_features, random_batch, tiny_config
 
 
 @pytest.fixture(scope="module")
-def backbone(tmp_path_factory):
-    return write_tiny_backbone(tmp_path_factory.mktemp("tiny_vlm"))
-
-
-@pytest.fixture(scope="module")
 def policy(backbone):
     torch.manual_seed(0)
     return DSVLAPolicy(tiny_config(backbone))

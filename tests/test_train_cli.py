@@ -13,7 +13,6 @@ import torch
 
 from lerobot_dsvla.policies.dsvla.modeling_dsvla import DSVLAPolicy
 from lerobot_dsvla.tools.quickstart import TINY_CPU_POLICY
-from lerobot_dsvla.tools.tiny_backbone import write_tiny_backbone
 from tests.helpers import write_libero_like_dataset
 
 REPO = Path(__file__).resolve().parents[1]
@@ -30,11 +29,6 @@ def lerobot_train(args: list[str]) -> subprocess.CompletedProcess:
 @pytest.fixture(scope="module")
 def dataset(tmp_path_factory):
     return write_libero_like_dataset(tmp_path_factory.mktemp("data") / "libero_like", n_episodes=2, length=20)
-
-
-@pytest.fixture(scope="module")
-def backbone(tmp_path_factory):
-    return write_tiny_backbone(tmp_path_factory.mktemp("vlm"))
 
 
 def test_tiny_cpu_preset_is_one_file_shipped_with_the_package():
