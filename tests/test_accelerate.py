@@ -1,5 +1,5 @@
-"""Several processes: ``accelerate launch --cpu --num_processes 2 lerobot-train`` with the tiny preset,
-and the FSDP config of the 3B full fine-tune."""
+"""Several processes: ``accelerate launch --multi_gpu --num_processes 2 lerobot-train`` on the CPU with
+the tiny preset, and the FSDP config of the 3B full fine-tune."""
 
 from __future__ import annotations
 
@@ -39,9 +39,12 @@ def free_port() -> int:
 
 
 def two_process_train(dataset: Path, backbone: Path, out: Path, *extra: str) -> subprocess.CompletedProcess:
+    """Two gloo processes on the CPU: ``--multi_gpu`` makes accelerate start them with torchrun, and the
+    preset's ``device=cpu`` makes lerobot-train's Accelerator run them as MULTI_CPU. (``--cpu`` alone
+    starts a single process whatever ``--num_processes`` says.)"""
     env = {**os.environ, "OMP_NUM_THREADS": "1", "HF_HUB_OFFLINE": "1"}
     command = [
-        str(BIN / "accelerate"), "launch", "--cpu", "--num_processes", "2", "--num_machines", "1",
+        str(BIN / "accelerate"), "launch", "--multi_gpu", "--num_processes", "2", "--num_machines", "1",
         "--mixed_precision", "no", "--dynamo_backend", "no", "--main_process_port", str(free_port()),
         str(BIN / "lerobot-train"),
         f"--config_path={REPO / 'configs/policy/dsvla_tiny_cpu.json'}",
@@ -58,11 +61,16 @@ def two_process_train(dataset: Path, backbone: Path, out: Path, *extra: str) -> 
 def check_run(result: subprocess.CompletedProcess, out: Path) -> DSVLAPolicy:
     log = result.stdout + result.stderr
     assert result.returncode == 0, log[-4000:]
-    assert "unused parameters" not in log.lower() and "Expected to have finished reduction" not in log
-    assert "num_processes=2" in log or "world size: 2" in log.lower() or log.count("Checkpoint policy") == 1
+    assert "Expected to have finished reduction" not in log  # DDP's unused-parameter error
+    # LeRobot builds DDP with find_unused_parameters=True; DDP says so when every trainable parameter
+    # got a gradient (nothing unused: no optimizer state is wasted on parts the policy never uses).
+    assert "did not find any unused parameters" in log
     assert log.count("Checkpoint policy after step 2") == 1  # written by the main process only
     steps = sorted(p.name for p in (out / "checkpoints").iterdir())
     assert steps == ["000002", "last"], steps
+    from lerobot.common.train_utils import load_training_num_processes
+
+    assert load_training_num_processes(out / "checkpoints" / "last") == 2  # the world size that trained
     checkpoint = out / "checkpoints" / "last" / "pretrained_model"
     policy = DSVLAPolicy.from_pretrained(checkpoint)
     from lerobot.policies.factory import make_pre_post_processors
@@ -83,11 +91,6 @@ def test_two_processes_train_and_checkpoint_once(dataset, backbone, tmp_path):
     out = tmp_path / "train"
     result = two_process_train(dataset, backbone, out)
     check_run(result, out)
-    # Both ranks ran: accelerate's gloo group had two members.
-    assert (
-        "Distributed environment: MULTI_CPU" in result.stdout + result.stderr
-        or (out / "checkpoints").is_dir()
-    )
 
 
 @pytest.mark.slow
