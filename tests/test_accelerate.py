@@ -3,7 +3,9 @@ the tiny preset, and the FSDP config of the 3B full fine-tune."""
 
 from __future__ import annotations
 
+import contextlib
 import os
+import signal
 import socket
 import subprocess
 import sys
@@ -53,9 +55,31 @@ def two_process_train(dataset: Path, backbone: Path, out: Path, *extra: str) -> 
         "--steps=2", "--batch_size=2", "--save_freq=2", "--log_freq=1",
         f"--output_dir={out}", "--wandb.enable=false", *extra,
     ]  # fmt: skip
-    return subprocess.run(
-        command, capture_output=True, text=True, env=env, stdin=subprocess.DEVNULL, timeout=900
-    )
+    # Its own process group, so that a timeout (or an interrupted test) takes the torchrun workers
+    # down too instead of leaving them waiting on their peer.
+    process = subprocess.Popen(
+        command, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env,
+        stdin=subprocess.DEVNULL, start_new_session=True,
+    )  # fmt: skip
+    try:
+        stdout, stderr = process.communicate(timeout=900)
+    finally:
+        if process.poll() is None or _group_alive(process.pid):
+            _kill_group(process.pid)
+    return subprocess.CompletedProcess(command, process.returncode, stdout, stderr)
+
+
+def _group_alive(pgid: int) -> bool:
+    try:
+        os.killpg(pgid, 0)
+    except ProcessLookupError:
+        return False
+    return True
+
+
+def _kill_group(pgid: int) -> None:
+    with contextlib.suppress(ProcessLookupError):
+        os.killpg(pgid, signal.SIGKILL)
 
 
 def check_run(result: subprocess.CompletedProcess, out: Path) -> DSVLAPolicy:
