@@ -26,7 +26,8 @@ import shutil
 import subprocess
 import sys
 import time
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -55,7 +56,8 @@ class QuickstartConfig:
     image_size: int = 64
     train_steps: int = 2000
     batch_size: int = 16
-    eval_episodes: int = 5
+    eval_episodes: int = 10
+    expert_episodes: int = 5
     levels: list[str] = field(default_factory=lambda: list(DEFAULT_LEVELS))
     episode_length: int | None = None
     include_expert: bool = True
@@ -104,22 +106,71 @@ def subprocess_env(config: QuickstartConfig) -> dict[str, str]:
 
 def train_arguments(config: QuickstartConfig, backbone: Path, data: Path, train_dir: Path) -> list[str]:
     """``lerobot-train`` arguments of the quickstart's training stage."""
-    policy = {**TINY_CPU_POLICY, **config.policy_overrides}
-    args = [f"--policy.{key}={_cli_value(value)}" for key, value in policy.items()]
+    return tiny_train_arguments(
+        {**TINY_CPU_POLICY, **config.policy_overrides},
+        backbone=backbone,
+        data=data,
+        repo_id="local/dsvla_quickstart",
+        output_dir=train_dir,
+        steps=config.train_steps,
+        batch_size=config.batch_size,
+        seed=config.seed,
+    )
+
+
+def tiny_train_arguments(
+    policy: dict[str, Any],
+    *,
+    backbone: Path,
+    data: Path,
+    repo_id: str,
+    output_dir: Path,
+    steps: int,
+    batch_size: int,
+    seed: int,
+) -> list[str]:
+    """``lerobot-train`` arguments for a policy config on a local dataset, on the CPU, offline.
+
+    Args:
+        policy: Policy fields (``type`` included), e.g. the tiny preset with overrides.
+        backbone: Folder of the VLM.
+        data: Root of the local LeRobotDataset.
+        repo_id: The dataset's repo id.
+        output_dir: Training output folder (LeRobot requires it not to exist).
+        steps: Training steps; one checkpoint is saved at the end.
+        batch_size: Batch size.
+        seed: Training seed.
+    """
     return [
-        *args,
+        *[f"--policy.{key}={_cli_value(value)}" for key, value in policy.items()],
         f"--policy.vlm_model_name={backbone}",
-        "--dataset.repo_id=local/dsvla_quickstart",
+        f"--dataset.repo_id={repo_id}",
         f"--dataset.root={data}",
-        f"--output_dir={train_dir}",
-        f"--steps={config.train_steps}",
-        f"--batch_size={config.batch_size}",
-        f"--save_freq={config.train_steps}",
-        f"--log_freq={max(1, config.train_steps // 20)}",
+        f"--output_dir={output_dir}",
+        f"--steps={steps}",
+        f"--batch_size={batch_size}",
+        f"--save_freq={steps}",
+        f"--log_freq={max(1, steps // 20)}",
         "--num_workers=0",
         "--wandb.enable=false",
-        f"--seed={config.seed}",
+        f"--seed={seed}",
     ]
+
+
+@contextmanager
+def environment(env: dict[str, str]) -> Iterator[None]:
+    """Run the block with ``os.environ`` updated by ``env`` (the benchmark's subprocesses inherit it),
+    then restore every changed variable."""
+    previous = {k: os.environ.get(k) for k in env}
+    os.environ.update(env)
+    try:
+        yield
+    finally:
+        for key, value in previous.items():
+            if value is None:
+                os.environ.pop(key, None)
+            else:
+                os.environ[key] = value
 
 
 def _cli_value(value: Any) -> str:
@@ -232,37 +283,34 @@ def run_quickstart(config: QuickstartConfig) -> dict[str, float]:
 
     if stage("benchmark"):
         start = time.perf_counter()
-        policies = [PolicySpec("dsvla_tiny", str(checkpoint))]
+        # The policy on every held-out episode; the scripted expert, a reference that re-plans from
+        # privileged state, on the first `expert_episodes` of them (the same ones: paired).
+        runs = [([PolicySpec("dsvla_tiny", str(checkpoint))], config.eval_episodes)]
         if config.include_expert:
-            policies.append(PolicySpec("scripted_expert", "expert"))
-        dirs["benchmark"].mkdir(parents=True, exist_ok=True)
-        previous = {k: os.environ.get(k) for k in env}
-        os.environ.update(env)
-        try:
-            run_benchmark(
-                BenchmarkConfig(
-                    policies=policies,
-                    suites=[config.suite],
-                    levels=list(config.levels),
-                    output_dir=dirs["benchmark"],
-                    n_episodes=config.eval_episodes,
-                    task_ids=[config.task_id],
-                    image_size=config.image_size,
-                    episode_length=config.episode_length,
-                    device="cpu",
-                    seed=config.seed,
-                    assets_dir=config.assets_dir,
-                    record_dynamics=True,
-                    extra_eval_args=["--env.hard_reset=false"],
-                    jobs=config.eval_jobs,
-                )
+            runs.append(
+                ([PolicySpec("scripted_expert", "expert")], min(config.expert_episodes, config.eval_episodes))
             )
-        finally:
-            for key, value in previous.items():
-                if value is None:
-                    os.environ.pop(key, None)
-                else:
-                    os.environ[key] = value
+        dirs["benchmark"].mkdir(parents=True, exist_ok=True)
+        with environment(env):
+            for policies, n_episodes in runs:
+                run_benchmark(
+                    BenchmarkConfig(
+                        policies=policies,
+                        suites=[config.suite],
+                        levels=list(config.levels),
+                        output_dir=dirs["benchmark"],
+                        n_episodes=n_episodes,
+                        task_ids=[config.task_id],
+                        image_size=config.image_size,
+                        episode_length=config.episode_length,
+                        device="cpu",
+                        seed=config.seed,
+                        assets_dir=config.assets_dir,
+                        record_dynamics=True,
+                        extra_eval_args=["--env.hard_reset=false"],
+                        jobs=config.eval_jobs,
+                    )
+                )
         timings["benchmark"] = time.perf_counter() - start
         _mark_done(dirs["benchmark"], wall_s=timings["benchmark"])
 
@@ -324,7 +372,13 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--train-steps", type=int, default=defaults.train_steps)
     parser.add_argument("--batch-size", type=int, default=defaults.batch_size)
     parser.add_argument(
-        "--eval-episodes", type=int, default=defaults.eval_episodes, help="Episodes per level."
+        "--eval-episodes", type=int, default=defaults.eval_episodes, help="Held-out episodes per level."
+    )
+    parser.add_argument(
+        "--expert-episodes",
+        type=int,
+        default=defaults.expert_episodes,
+        help="Episodes per level of the scripted expert's reference row (the first of the held-out ones).",
     )
     parser.add_argument("--levels", default=",".join(defaults.levels), help="Comma-separated levels.")
     parser.add_argument("--episode-length", type=int, default=None, help="Override the suite's horizon.")
@@ -375,6 +429,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         train_steps=args.train_steps,
         batch_size=args.batch_size,
         eval_episodes=args.eval_episodes,
+        expert_episodes=args.expert_episodes,
         levels=[lv.strip() for lv in args.levels.split(",") if lv.strip()],
         episode_length=args.episode_length,
         include_expert=not args.no_expert,

@@ -44,7 +44,9 @@ from lerobot_dsvla.tools.quickstart import (
     _cli_value,
     _run,
     default_assets_dir,
+    environment,
     subprocess_env,
+    tiny_train_arguments,
 )
 
 logger = logging.getLogger(__name__)
@@ -195,21 +197,16 @@ def _train_one(
     if run_dir.exists():
         shutil.rmtree(run_dir)
     run_dir.parent.mkdir(parents=True, exist_ok=True)
-    policy = {**TINY_CPU_POLICY, **overrides}
-    args = [
-        *[f"--policy.{key}={_cli_value(value)}" for key, value in policy.items()],
-        f"--policy.vlm_model_name={dirs['backbone']}",
-        "--dataset.repo_id=local/dsvla_study",
-        f"--dataset.root={dirs['data']}",
-        f"--output_dir={run_dir}",
-        f"--steps={config.train_steps}",
-        f"--batch_size={config.batch_size}",
-        f"--save_freq={config.train_steps}",
-        f"--log_freq={max(1, config.train_steps // 20)}",
-        "--num_workers=0",
-        "--wandb.enable=false",
-        f"--seed={seed}",
-    ]
+    args = tiny_train_arguments(
+        {**TINY_CPU_POLICY, **overrides},
+        backbone=dirs["backbone"],
+        data=dirs["data"],
+        repo_id="local/dsvla_study",
+        output_dir=run_dir,
+        steps=config.train_steps,
+        batch_size=config.batch_size,
+        seed=seed,
+    )
     start = time.perf_counter()
     log = dirs["train"] / f"{run_dir.name}.log"
     _run([_bin("lerobot-train"), *args], log, env)
@@ -270,9 +267,7 @@ def run_study(config: StudyConfig) -> dict[str, float]:
         extra = ["--env.hard_reset=false"]
         extra += [f"--policy.{k}={_cli_value(v)}" for k, v in config.eval_overrides.items()]
         dirs["benchmark"].mkdir(parents=True, exist_ok=True)
-        previous = {k: os.environ.get(k) for k in env}
-        os.environ.update(env)
-        try:
+        with environment(env):
             run_benchmark(
                 BenchmarkConfig(
                     policies=policies,
@@ -290,12 +285,6 @@ def run_study(config: StudyConfig) -> dict[str, float]:
                     jobs=config.jobs,
                 )
             )
-        finally:
-            for key, value in previous.items():
-                if value is None:
-                    os.environ.pop(key, None)
-                else:
-                    os.environ[key] = value
         timings["benchmark"] = time.perf_counter() - start
         _mark_done(dirs["benchmark"], wall_s=timings["benchmark"])
 
