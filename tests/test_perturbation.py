@@ -1,4 +1,4 @@
-"""Tests of the action-perturbation protocol and wrapper (DESIGN.md section 3). No LIBERO needed."""
+"""Tests of the action-perturbation protocol and wrapper (README, "The protocol"). No LIBERO needed."""
 
 from __future__ import annotations
 
@@ -66,7 +66,7 @@ def _rollout(wrapper: ActionPerturbationWrapper, actions: np.ndarray, seed: int 
 # ------------------------------------------------------------------ presets / windows
 
 
-# Written out from DESIGN.md section 3's table (not derived from the presets).
+# Written out from the README's protocol table (not derived from the presets).
 TABLE = {
     # level: (active steps, translation-overwrite steps, gripper steps, trans std, rot std, override, mode)
     "none": ([], [], [], 0.0, 0.0, None, "none"),

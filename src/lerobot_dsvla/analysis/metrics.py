@@ -1,4 +1,4 @@
-"""The paper's metrics (DESIGN.md section 4) computed from loaded cells and episode records.
+"""The paper's metrics (README, "What the report looks like") computed from loaded cells and episode records.
 
 Conventions:
 

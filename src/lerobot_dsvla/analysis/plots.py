@@ -19,10 +19,10 @@ from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 
 from lerobot_dsvla.analysis.records import level_order, suite_order
+from lerobot_dsvla.envs.perturbation import METRES_PER_ACTION_UNIT
 
 logger = logging.getLogger(__name__)
 
-ACTION_TO_METRES = 0.05
 """LIBERO's controller moves the goal about 5 cm per unit of translation command."""
 
 
@@ -271,7 +271,7 @@ def plot_trajectory(
                 ax.plot(seg[:, i], seg[:, j], color="orange", lw=4, alpha=0.5, zorder=1)
                 tips = []
                 for t in steps:
-                    d = disp[t] * ACTION_TO_METRES
+                    d = disp[t] * METRES_PER_ACTION_UNIT
                     if abs(d[i]) + abs(d[j]) < 1e-9:
                         continue
                     tip = (pos[t, i] + d[i], pos[t, j] + d[j])

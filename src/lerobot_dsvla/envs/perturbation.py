@@ -1,4 +1,4 @@
-"""The closed-loop action-perturbation protocol (DESIGN.md section 3).
+"""The closed-loop action-perturbation protocol (README, "The protocol").
 
 A perturbation corrupts the *executed* 7-DoF action (3 translation, 3 rotation, 1 gripper) during a
 window of policy steps ``[start, start + length)``. Inside the window, in this order:
@@ -36,6 +36,7 @@ __all__ = [
     "GRIPPER_MODES",
     "DEFAULT_LEVELS",
     "PAPER_PRINTED_VALUES",
+    "METRES_PER_ACTION_UNIT",
     "PERTURBATION_LEVELS",
     "PERTURBATION_PRESETS",
     "SEEDLESS_EPISODE_OFFSET",
@@ -279,7 +280,10 @@ PERTURBATION_PRESETS: dict[str, PerturbationProtocol] = {
         gripper_steps=25,
     ),
 }
-"""The paper's difficulty levels as adopted in DESIGN.md section 3, in display order."""
+"""The paper's difficulty levels as this project adopts them (README, "The protocol"), in display order."""
+
+METRES_PER_ACTION_UNIT = 0.05
+"""Controller-goal displacement of a translation action of 1.0 in LIBERO's OSC controller (5 cm)."""
 
 PERTURBATION_LEVELS: tuple[str, ...] = tuple(PERTURBATION_PRESETS)
 """Every level name, in display order (clean first, then by difficulty): the one list to import."""

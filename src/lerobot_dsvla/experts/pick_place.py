@@ -35,6 +35,8 @@ from typing import Any
 
 import numpy as np
 
+from lerobot_dsvla.envs.perturbation import METRES_PER_ACTION_UNIT
+
 # Verified: 5 of 5 fixed initial states (0-4) solved for each listed task, physics-only rollouts,
 # 90-130 steps (spatial, object, goal) and 210-240 steps (libero_10's two-object tasks). Left out:
 # tasks whose goal is not pick-and-place (drawers, stove knob, pushing), and those measured to fail:
@@ -142,7 +144,9 @@ class Phase(Enum):
 class ExpertParams:
     """Gains, tolerances and timeouts of the scripted expert (all distances in metres)."""
 
-    action_scale: float = 0.05  # metres of controller-goal motion per unit translation action
+    action_scale: float = (
+        METRES_PER_ACTION_UNIT  # metres of controller-goal motion per unit translation action
+    )
     gain: float = 1.0  # proportional gain on the position error (in action units per action_scale)
     max_action: float = 1.0  # translation action magnitude cap, free space
     max_action_fine: float = 0.5  # cap near contact (descend, lower)
