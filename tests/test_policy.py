@@ -545,3 +545,13 @@ def test_dynamics_hook_receives_each_prediction_and_the_recorder_writes_it(backb
 def test_record_dynamics_dir_points_to_the_hook():
     with pytest.raises(ValueError, match="register_dynamics_hook"):
         DSVLAConfig(record_dynamics_dir="somewhere")
+
+
+def test_truncated_weights_name_the_file(policy, tmp_path):
+    from lerobot_dsvla.policies.dsvla.checkpoint_files import CheckpointError
+
+    policy.save_pretrained(tmp_path)
+    weights = tmp_path / "model.safetensors"
+    weights.write_bytes(weights.read_bytes()[: weights.stat().st_size // 2])
+    with pytest.raises(CheckpointError, match=rf"{weights}.*truncated"):
+        DSVLAPolicy.from_pretrained(tmp_path)

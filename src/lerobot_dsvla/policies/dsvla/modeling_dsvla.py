@@ -28,6 +28,7 @@ from lerobot.utils.constants import ACTION, OBS_STATE
 from torch import Tensor, nn
 
 from lerobot_dsvla.policies.dsvla.action_heads import HeadState, build_action_head_from_config
+from lerobot_dsvla.policies.dsvla.checkpoint_files import check_safetensors
 from lerobot_dsvla.policies.dsvla.configuration_dsvla import DSVLAConfig
 from lerobot_dsvla.policies.dsvla.fusion import ActionQueryExtractor, GatedFiLM, StateHistoryEncoder
 from lerobot_dsvla.policies.dsvla.vlm_backbone import VLMBackbone, load_vlm, save_vlm_files
@@ -498,6 +499,9 @@ def _check_checkpoint_location(pretrained_name_or_path: str | Path) -> None:
             f"{text!r} is not a policy checkpoint: it lacks {', '.join(missing)}. LeRobot writes them under "
             "<output_dir>/checkpoints/<step>/pretrained_model."
         )
+    check_safetensors(
+        path / "model.safetensors"
+    )  # a truncated copy: name the file, not "incomplete metadata"
 
 
 def _bundled_vlm_dir(pretrained_name_or_path: str | Path, **hub: Any) -> Path | None:
