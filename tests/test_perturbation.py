@@ -5,7 +5,6 @@ from __future__ import annotations
 import dataclasses
 import doctest
 import json
-from typing import Any
 
 import gymnasium as gym
 import numpy as np
@@ -21,32 +20,8 @@ from lerobot_dsvla.envs.perturbation import (
     PerturbationProtocol,
     perturb_action,
 )
-
-HORIZON = 60
-
-
-class RecordingEnv(gym.Env):
-    """7-d Box actions; stores every action it receives; consumes its own generator in every step."""
-
-    metadata: dict[str, Any] = {"render_modes": []}
-
-    def __init__(self, max_episode_steps: int = HORIZON, action_dim: int = 7) -> None:
-        self.observation_space = gym.spaces.Box(-1.0, 1.0, (3,), dtype=np.float32)
-        self.action_space = gym.spaces.Box(-1.0, 1.0, (action_dim,), dtype=np.float32)
-        self._max_episode_steps = max_episode_steps
-        self.actions: list[np.ndarray] = []
-        self._t = 0
-
-    def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
-        super().reset(seed=seed)
-        self._t = 0
-        return self.np_random.uniform(-1, 1, 3).astype(np.float32), {"reset_info": 1}
-
-    def step(self, action):
-        self.actions.append(np.array(action, copy=True))
-        self._t += 1
-        obs = self.np_random.uniform(-1, 1, 3).astype(np.float32)
-        return obs, 0.0, self._t >= self._max_episode_steps, False, {"inner": 1}
+from tests.helpers import FAKE_ENV_HORIZON as HORIZON
+from tests.helpers import RecordingEnv
 
 
 def _policy_actions(n: int, seed: int, low: float = -0.5, high: float = 0.5) -> np.ndarray:

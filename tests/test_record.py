@@ -180,7 +180,7 @@ def test_all_failed_writes_nothing(
 
 
 def test_action_noise_perturbs_only_the_executed_translation() -> None:
-    from tests.test_perturbation import RecordingEnv
+    from tests.helpers import RecordingEnv
 
     horizon = 4000
     inner = RecordingEnv(max_episode_steps=horizon)

@@ -13,6 +13,7 @@ import pytest
 
 from lerobot_dsvla.envs import timing
 from lerobot_dsvla.envs.recording import EpisodeRecorderWrapper
+from tests.helpers import TinyArm
 
 PER_STEP = (
     "policy_actions",
@@ -24,56 +25,6 @@ PER_STEP = (
     "gap_ms",
     "inference_ms",
 )
-
-
-class TinyArm(gym.Env):
-    """Moves eef by 0.01 * action[:3]; succeeds after ``k`` steps (never if k is None)."""
-
-    metadata: dict[str, Any] = {"render_modes": []}
-
-    def __init__(
-        self, k: int | None = 3, horizon: int = 100, fake_perturbation: bool = False, eef: bool = True
-    ):
-        self.k, self.horizon, self.fake, self.eef = k, horizon, fake_perturbation, eef
-        self.action_space = gym.spaces.Box(-1.0, 1.0, (7,), np.float32)
-        self.observation_space = gym.spaces.Dict(
-            {
-                "robot_state": gym.spaces.Dict(
-                    {"eef": gym.spaces.Dict({"pos": gym.spaces.Box(-10, 10, (3,), np.float64)})}
-                )
-            }
-        )
-        self.t = 0
-        self.pos = np.zeros(3)
-
-    def _obs(self) -> dict[str, Any]:
-        return {"robot_state": {"eef": {"pos": self.pos.copy()}}} if self.eef else {"robot_state": {}}
-
-    def reset(self, *, seed: int | None = None, options: dict | None = None):
-        super().reset(seed=seed)
-        self.t = 0
-        self.pos = np.array([0.1, 0.2, 0.3])
-        return self._obs(), {"is_success": False}
-
-    def step(self, action):
-        action = np.asarray(action, np.float32)
-        info: dict[str, Any] = {}
-        executed = action
-        if self.fake:
-            active = 1 <= self.t < 3
-            executed = action + (0.5 if active else 0.0)
-            info["perturbation"] = {
-                "active": np.bool_(active),
-                "step": np.int64(self.t),
-                "window_step": np.int64(self.t - 1 if active else -1),
-                "policy_action": action.copy(),
-                "executed_action": executed.astype(np.float32),
-            }
-        self.t += 1
-        self.pos = self.pos + 0.01 * executed[:3]
-        success = self.k is not None and self.t >= self.k
-        info["is_success"] = success
-        return self._obs(), 0.0, success, self.t >= self.horizon and not success, info
 
 
 def _read(path: Path) -> list[dict[str, Any]]:
