@@ -4,7 +4,9 @@
 set -euo pipefail
 num_gpus="${NUM_GPUS:-$(python -c 'import torch; print(max(1, torch.cuda.device_count()))')}"
 out="${OUT:-outputs/dsvla_libero}"
-accelerate launch --multi_gpu --num_processes="$num_gpus" "$(which lerobot-train)" \
+# Full fine-tune sharded with FSDP (fp32 master weights, bf16 compute; see the README's Precision).
+accelerate launch --config_file configs/accelerate/fsdp_qwen2_5_vl_3b.yaml --num_processes="$num_gpus" \
+  "$(which lerobot-train)" \
   --config_path=configs/policy/dsvla_paper.json \
   --dataset.repo_id=HuggingFaceVLA/libero \
   --output_dir="$out/train"
