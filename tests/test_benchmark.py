@@ -370,8 +370,11 @@ def test_ctrl_c_stops_running_cells_starts_no_more_and_says_how_to_resume(tmp_pa
     script = write_fake_eval(tmp_path, {"none": [True], "d1": "sleep"})
     argv = ["--policy", "a=expert", "--policy", "b=expert", "--policy", "c=expert", "--suites", "libero_object",
             "--levels", "none,d1", "--task-ids", "0", "--n-episodes", "1", "--jobs", "2", "--output-dir", str(out)]  # fmt: skip
+    # A shell starts background jobs with SIGINT ignored, and Python then installs no Ctrl-C handler:
+    # restore the interactive one, which a terminal's Ctrl-C meets.
     program = (
-        "import sys\n"
+        "import signal, sys\n"
+        "signal.signal(signal.SIGINT, signal.default_int_handler)\n"
         "import lerobot_dsvla.benchmark.run as run\n"
         f"run.cell_command = lambda cfg, cell: [sys.executable, {str(script)!r}, *run.eval_arguments(cfg, cell)]\n"
         f"sys.exit(run.main({argv!r}))\n"
