@@ -3,7 +3,9 @@ backbone writer's folder rules, precision that trains, and training from a video
 
 from __future__ import annotations
 
+import contextlib
 import importlib.util
+import io
 import json
 import os
 import subprocess
@@ -35,10 +37,21 @@ def load_benchmark(name: str):
 
 
 def tiny_backbone_cli(*args: str) -> subprocess.CompletedProcess:
-    command = [sys.executable, "-m", "lerobot_dsvla.tools.tiny_backbone", *args]
-    env = {**os.environ, "OMP_NUM_THREADS": "1"}
-    return subprocess.run(
-        command, capture_output=True, text=True, env=env, stdin=subprocess.DEVNULL, timeout=300
+    """``lerobot-dsvla-tiny-backbone ARGS`` in this process (its ``main``), with its exit code and output.
+
+    An exception other than the CLI's own exit propagates and fails the test, as a traceback would.
+    """
+    from lerobot_dsvla.tools.tiny_backbone import main
+
+    stdout, stderr = io.StringIO(), io.StringIO()
+    code = 0
+    with contextlib.redirect_stdout(stdout), contextlib.redirect_stderr(stderr):
+        try:
+            main(list(args))
+        except SystemExit as exit_:
+            code = exit_.code if isinstance(exit_.code, int) else 1
+    return subprocess.CompletedProcess(
+        ["lerobot-dsvla-tiny-backbone", *args], code, stdout.getvalue(), stderr.getvalue()
     )
 
 
