@@ -72,15 +72,17 @@ class QuickstartConfig:
         return {s: self.output_dir / s for s in ("backbone", "data", "train", "benchmark", "report")}
 
 
-def _done(folder: Path) -> bool:
+def stage_done(folder: Path) -> bool:
+    """Whether a stage (or training run) folder was marked complete."""
     return (folder / DONE_MARKER).is_file()
 
 
-def _mark_done(folder: Path, **info: Any) -> None:
+def mark_stage_done(folder: Path, **info: Any) -> None:
+    """Mark a stage folder complete, with what it measured."""
     (folder / DONE_MARKER).write_text(json.dumps(info, indent=2) + "\n")
 
 
-def _fresh(folder: Path) -> Path:
+def fresh_folder(folder: Path) -> Path:
     """An interrupted stage starts again from an empty folder."""
     if folder.exists():
         shutil.rmtree(folder)
@@ -88,7 +90,7 @@ def _fresh(folder: Path) -> Path:
     return folder
 
 
-def subprocess_env(config: QuickstartConfig) -> dict[str, str]:
+def subprocess_env(torch_threads: int = 1, assets_dir: str | None = None) -> dict[str, str]:
     """Environment of the stage subprocesses.
 
     One torch thread: on a 2-core machine the simulator's software renderer and torch's OpenMP
@@ -97,10 +99,10 @@ def subprocess_env(config: QuickstartConfig) -> dict[str, str]:
     env = dict(os.environ)
     env.setdefault("MUJOCO_GL", "egl")
     env.setdefault("HF_HUB_OFFLINE", "1")  # every stage reads local files only
-    env["OMP_NUM_THREADS"] = str(config.torch_threads)
+    env["OMP_NUM_THREADS"] = str(torch_threads)
     env.setdefault("TOKENIZERS_PARALLELISM", "false")
-    if config.assets_dir is not None:
-        env["LEROBOT_DSVLA_LIBERO_ASSETS"] = str(config.assets_dir)
+    if assets_dir is not None:
+        env["LEROBOT_DSVLA_LIBERO_ASSETS"] = str(assets_dir)
     return env
 
 
@@ -142,7 +144,7 @@ def tiny_train_arguments(
         seed: Training seed.
     """
     return [
-        *[f"--policy.{key}={_cli_value(value)}" for key, value in policy.items()],
+        *[f"--policy.{key}={cli_value(value)}" for key, value in policy.items()],
         f"--policy.vlm_model_name={backbone}",
         f"--dataset.repo_id={repo_id}",
         f"--dataset.root={data}",
@@ -173,15 +175,15 @@ def environment(env: dict[str, str]) -> Iterator[None]:
                 os.environ[key] = value
 
 
-def _cli_value(value: Any) -> str:
+def cli_value(value: Any) -> str:
     if isinstance(value, bool):
         return str(value).lower()
     if isinstance(value, list | tuple):
-        return "[" + ",".join(_cli_value(v) for v in value) + "]"
+        return "[" + ",".join(cli_value(v) for v in value) + "]"
     return str(value)
 
 
-def _run(command: list[str], log_path: Path, env: dict[str, str]) -> None:
+def run_logged(command: list[str], log_path: Path, env: dict[str, str]) -> None:
     with log_path.open("w") as log:
         log.write(" ".join(command) + "\n")
         log.flush()
@@ -195,7 +197,7 @@ def _run(command: list[str], log_path: Path, env: dict[str, str]) -> None:
         )
 
 
-def _bin(name: str) -> str:
+def console_script(name: str) -> str:
     """A console script of this environment (next to its Python)."""
     candidate = Path(sys.executable).with_name(name)
     return str(candidate) if candidate.exists() else name
@@ -213,7 +215,7 @@ def run_quickstart(config: QuickstartConfig) -> dict[str, float]:
 
     dirs = config.stage_dirs
     config.output_dir.mkdir(parents=True, exist_ok=True)
-    env = subprocess_env(config)
+    env = subprocess_env(config.torch_threads, config.assets_dir)
     os.environ.update({k: env[k] for k in ("MUJOCO_GL", "OMP_NUM_THREADS")})
     import torch
 
@@ -221,7 +223,7 @@ def run_quickstart(config: QuickstartConfig) -> dict[str, float]:
     timings: dict[str, float] = {}
 
     def stage(name: str) -> bool:
-        if _done(dirs[name]):
+        if stage_done(dirs[name]):
             print(f"[{name}] complete, skipped ({dirs[name]})")
             return False
         print(f"[{name}] running ...", flush=True)
@@ -229,9 +231,9 @@ def run_quickstart(config: QuickstartConfig) -> dict[str, float]:
 
     if stage("backbone"):
         start = time.perf_counter()
-        write_tiny_backbone(_fresh(dirs["backbone"]))
+        write_tiny_backbone(fresh_folder(dirs["backbone"]))
         timings["backbone"] = time.perf_counter() - start
-        _mark_done(dirs["backbone"], wall_s=timings["backbone"])
+        mark_stage_done(dirs["backbone"], wall_s=timings["backbone"])
 
     if stage("data"):
         start = time.perf_counter()
@@ -254,7 +256,7 @@ def run_quickstart(config: QuickstartConfig) -> dict[str, float]:
             hard_reset=False,
         )
         timings["data"] = time.perf_counter() - start
-        _mark_done(
+        mark_stage_done(
             data,
             wall_s=timings["data"],
             n_saved=summary.n_saved,
@@ -272,13 +274,16 @@ def run_quickstart(config: QuickstartConfig) -> dict[str, float]:
             shutil.rmtree(train_dir)
         train_dir.parent.mkdir(parents=True, exist_ok=True)
         log = config.output_dir / "train.log"
-        _run(
-            [_bin("lerobot-train"), *train_arguments(config, dirs["backbone"], dirs["data"], train_dir)],
+        run_logged(
+            [
+                console_script("lerobot-train"),
+                *train_arguments(config, dirs["backbone"], dirs["data"], train_dir),
+            ],
             log,
             env,
         )
         timings["train"] = time.perf_counter() - start
-        _mark_done(train_dir, wall_s=timings["train"], log=str(log))
+        mark_stage_done(train_dir, wall_s=timings["train"], log=str(log))
     checkpoint = train_dir / "checkpoints" / "last" / "pretrained_model"
 
     if stage("benchmark"):
@@ -312,18 +317,18 @@ def run_quickstart(config: QuickstartConfig) -> dict[str, float]:
                     )
                 )
         timings["benchmark"] = time.perf_counter() - start
-        _mark_done(dirs["benchmark"], wall_s=timings["benchmark"])
+        mark_stage_done(dirs["benchmark"], wall_s=timings["benchmark"])
 
     if stage("report"):
         from lerobot_dsvla.analysis.report import main as report_main
 
         start = time.perf_counter()
-        _fresh(dirs["report"])
+        fresh_folder(dirs["report"])
         code = report_main([str(dirs["benchmark"]), "--output-dir", str(dirs["report"])])
         if code not in (0, None):
             raise RuntimeError(f"lerobot-dsvla-report failed with exit code {code}")
         timings["report"] = time.perf_counter() - start
-        _mark_done(dirs["report"], wall_s=timings["report"])
+        mark_stage_done(dirs["report"], wall_s=timings["report"])
 
     times = config.output_dir / "stage_times.json"
     previous_times = json.loads(times.read_text()) if times.is_file() else {}

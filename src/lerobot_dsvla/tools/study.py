@@ -38,13 +38,15 @@ from typing import Any
 
 from lerobot_dsvla.envs.perturbation import DEFAULT_LEVELS
 from lerobot_dsvla.tools.quickstart import (
-    DONE_MARKER,
     TINY_CPU_POLICY,
-    _bin,
-    _cli_value,
-    _run,
+    cli_value,
+    console_script,
     default_assets_dir,
     environment,
+    fresh_folder,
+    mark_stage_done,
+    run_logged,
+    stage_done,
     subprocess_env,
     tiny_train_arguments,
 )
@@ -128,14 +130,6 @@ class StudyConfig:
         return f"{variant}-s{seed}"
 
 
-def _done(folder: Path) -> bool:
-    return (folder / DONE_MARKER).is_file()
-
-
-def _mark_done(folder: Path, **info: Any) -> None:
-    (folder / DONE_MARKER).write_text(json.dumps(info, indent=2) + "\n")
-
-
 def _record(config: StudyConfig, data_dir: Path) -> dict[str, Any]:
     """Record the demonstrations: a noise-injected set per task, plus one per ``demo_perturb`` level.
 
@@ -192,7 +186,7 @@ def _train_one(
 ) -> str:
     dirs = _dirs(config)
     run_dir = dirs["train"] / config.run_name(name, seed)
-    if _done(run_dir):
+    if stage_done(run_dir):
         return f"{run_dir.name}: complete, skipped"
     if run_dir.exists():
         shutil.rmtree(run_dir)
@@ -209,9 +203,9 @@ def _train_one(
     )
     start = time.perf_counter()
     log = dirs["train"] / f"{run_dir.name}.log"
-    _run([_bin("lerobot-train"), *args], log, env)
+    run_logged([console_script("lerobot-train"), *args], log, env)
     wall = time.perf_counter() - start
-    _mark_done(run_dir, wall_s=wall, variant=name, seed=seed, overrides=overrides)
+    mark_stage_done(run_dir, wall_s=wall, variant=name, seed=seed, overrides=overrides)
     return f"{run_dir.name}: trained in {wall:.0f} s"
 
 
@@ -226,22 +220,20 @@ def run_study(config: StudyConfig) -> dict[str, float]:
 
     dirs = _dirs(config)
     config.output_dir.mkdir(parents=True, exist_ok=True)
-    env = subprocess_env(config)  # type: ignore[arg-type]
+    env = subprocess_env(config.torch_threads, config.assets_dir)
     os.environ.update({k: env[k] for k in ("MUJOCO_GL", "OMP_NUM_THREADS")})
     timings: dict[str, float] = {}
 
-    if not _done(dirs["backbone"]):
-        if dirs["backbone"].exists():
-            shutil.rmtree(dirs["backbone"])
-        write_tiny_backbone(dirs["backbone"])
-        _mark_done(dirs["backbone"])
+    if not stage_done(dirs["backbone"]):
+        write_tiny_backbone(fresh_folder(dirs["backbone"]))
+        mark_stage_done(dirs["backbone"])
 
-    if not _done(dirs["data"]):
+    if not stage_done(dirs["data"]):
         print("[data] recording demonstrations ...", flush=True)
         start = time.perf_counter()
         info = _record(config, dirs["data"])
         timings["data"] = time.perf_counter() - start
-        _mark_done(dirs["data"], wall_s=timings["data"], **info)
+        mark_stage_done(dirs["data"], wall_s=timings["data"], **info)
         print(
             f"[data] {info['n_saved']} demonstrations saved, {info['n_failed']} failed expert episodes dropped"
         )
@@ -253,7 +245,7 @@ def run_study(config: StudyConfig) -> dict[str, float]:
             print(f"[train] {message}", flush=True)
     timings["train"] = time.perf_counter() - start
 
-    if not _done(dirs["benchmark"]):
+    if not stage_done(dirs["benchmark"]):
         start = time.perf_counter()
         policies = [
             PolicySpec(
@@ -265,7 +257,7 @@ def run_study(config: StudyConfig) -> dict[str, float]:
             for name, _, seed in runs
         ]
         extra = ["--env.hard_reset=false"]
-        extra += [f"--policy.{k}={_cli_value(v)}" for k, v in config.eval_overrides.items()]
+        extra += [f"--policy.{k}={cli_value(v)}" for k, v in config.eval_overrides.items()]
         dirs["benchmark"].mkdir(parents=True, exist_ok=True)
         with environment(env):
             run_benchmark(
@@ -286,13 +278,11 @@ def run_study(config: StudyConfig) -> dict[str, float]:
                 )
             )
         timings["benchmark"] = time.perf_counter() - start
-        _mark_done(dirs["benchmark"], wall_s=timings["benchmark"])
+        mark_stage_done(dirs["benchmark"], wall_s=timings["benchmark"])
 
     from lerobot_dsvla.analysis.report import main as report_main
 
-    if dirs["report"].exists():
-        shutil.rmtree(dirs["report"])
-    dirs["report"].mkdir(parents=True)
+    fresh_folder(dirs["report"])
     code = report_main([str(dirs["benchmark"]), "--output-dir", str(dirs["report"])])
     if code not in (0, None):
         raise RuntimeError(f"lerobot-dsvla-report failed with exit code {code}")
