@@ -499,9 +499,8 @@ def _check_checkpoint_location(pretrained_name_or_path: str | Path) -> None:
             f"{text!r} is not a policy checkpoint: it lacks {', '.join(missing)}. LeRobot writes them under "
             "<output_dir>/checkpoints/<step>/pretrained_model."
         )
-    check_safetensors(
-        path / "model.safetensors"
-    )  # a truncated copy: name the file, not "incomplete metadata"
+    # A truncated copy: name the file, rather than safetensors' bare "incomplete metadata".
+    check_safetensors(path / "model.safetensors")
 
 
 def _bundled_vlm_dir(pretrained_name_or_path: str | Path, **hub: Any) -> Path | None:
