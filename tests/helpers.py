@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 from pathlib import Path
 from typing import Any
 
@@ -11,6 +12,7 @@ import torch
 from lerobot.configs.types import FeatureType, PolicyFeature
 
 from lerobot_dsvla import DSVLAConfig
+from lerobot_dsvla.envs.perturbation import PERTURBATION_PRESETS
 from lerobot_dsvla.tools.record import FPS, dataset_features
 
 TASK = "put the black bowl on the plate"
@@ -178,3 +180,108 @@ class TinyArm(gym.Env):
         success = self.k is not None and self.t >= self.k
         info["is_success"] = success
         return self._obs(), 0.0, success, self.t >= self.horizon and not success, info
+
+
+# Benchmark cell folders as `lerobot-dsvla-benchmark` writes them, for the report and records tests.
+
+
+def eval_info_json(suite: str, per_task: dict[int, list[bool]]) -> dict[str, Any]:
+    """eval_info.json as lerobot 0.6.1's eval_main writes it (eval_policy_all's return value)."""
+    tasks = [
+        {
+            "task_group": suite,
+            "task_id": tid,
+            "metrics": {
+                "sum_rewards": [float(s) for s in succ],
+                "max_rewards": [float(s) for s in succ],
+                "successes": succ,
+                "video_paths": [],
+                "predicted_video_paths": [],
+            },
+        }
+        for tid, succ in per_task.items()
+    ]
+    flat = [s for succ in per_task.values() for s in succ]
+    agg = {"avg_sum_reward": 0.0, "avg_max_reward": 0.0, "pc_success": 100.0 * sum(flat) / len(flat)}
+    return {
+        "per_task": tasks,
+        "per_group": {
+            suite: {**agg, "n_episodes": len(flat), "video_paths": [], "predicted_video_paths": []}
+        },
+        "overall": {**agg, "n_episodes": len(flat), "eval_s": 1.0, "eval_ep_s": 0.1, "video_paths": []},
+    }
+
+
+def cell_json(
+    policy: str,
+    level: str,
+    suite: str,
+    task_ids: list[int],
+    shard: tuple[int, int] = (0, 1),
+    complete: bool = True,
+    gate: bool = True,
+) -> dict[str, Any]:
+    """cell.json as the benchmark writes it, with the protocol that ran (here: the level's preset)."""
+    return {
+        "policy": policy,
+        "policy_path": f"/ckpt/{policy}",
+        "policy_info": {"type": "dsvla", "use_inhibitory_gate": gate, "head_type": "dendritic"},
+        "level": level,
+        "suite": suite,
+        "task_ids": task_ids,
+        "n_episodes_per_task": 5,
+        "shard": list(shard),
+        "protocol": PERTURBATION_PRESETS[level].to_dict(),
+        "seed": 1000,
+        "batch_size": 1,
+        "complete": complete,
+        "wall_s": 1.0,
+    }
+
+
+def write_cell(folder: Path, meta: dict, eval_info: dict, episodes: list[dict] | None = None) -> None:
+    """Write one benchmark cell folder: cell.json, eval_info.json and optional episode records."""
+    folder.mkdir(parents=True, exist_ok=True)
+    (folder / "cell.json").write_text(json.dumps(meta))
+    (folder / "eval_info.json").write_text(json.dumps(eval_info))
+    if episodes:
+        (folder / "episodes-task0-env0-pid1.jsonl").write_text(
+            "".join(json.dumps(e) + "\n" for e in episodes)
+        )
+
+
+def episode_record(
+    suite: str,
+    task_id: int,
+    seed: int | None,
+    executed: list[list[float]],
+    success_step: int | None,
+    loop: list[float],
+    inf: list[float],
+) -> dict[str, Any]:
+    """One episode record (a line of the benchmark's episodes-*.jsonl) under the d1 preset."""
+    n = len(executed)
+    return {
+        "format_version": 1,
+        "suite": suite,
+        "task_id": task_id,
+        "level": "d1",
+        "protocol": PERTURBATION_PRESETS["d1"].to_dict(),
+        "env_index": 0,
+        "episode_key": seed,
+        "seeded": seed is not None,
+        "success": success_step is not None,
+        "success_step": success_step,
+        "n_steps": n,
+        "ended_by": "terminated",
+        "truncated": False,
+        "eef_pos_initial": [0.0, 0.0, 0.0],
+        "policy_actions": [[0.0] * 7 for _ in range(n)],
+        "executed_actions": executed,
+        "perturbed": [i == 1 for i in range(n)],
+        "eef_pos": [[0.01 * (i + 1), 0.005 * i, 0.002 * i] for i in range(n)],
+        "loop_ms": loop,
+        "env_ms": [x / 2 for x in loop],
+        "gap_ms": [x / 2 for x in loop],
+        "inference_ms": inf,
+    }

@@ -9,7 +9,6 @@ import logging
 import math
 import re
 from pathlib import Path
-from typing import Any
 
 import pytest
 
@@ -18,6 +17,7 @@ from lerobot_dsvla.analysis.dynamics import dynamics_figure, load_dynamics, plot
 from lerobot_dsvla.analysis.metrics import action_variation, robustness, trajectory_stats
 from lerobot_dsvla.analysis.records import RecordsError, level_order, load_cells, select_episodes
 from lerobot_dsvla.envs.perturbation import PERTURBATION_PRESETS
+from tests.helpers import cell_json, episode_record, eval_info_json, write_cell
 
 PNG = b"\x89PNG\r\n\x1a\n"
 SUITES = ("libero_goal", "libero_object")
@@ -43,101 +43,17 @@ def _successes(n_succ: int, n: int) -> list[bool]:
     return [i < n_succ for i in range(n)]
 
 
-def _eval_info(suite: str, per_task: dict[int, list[bool]]) -> dict[str, Any]:
-    """eval_info.json as lerobot 0.6.1's eval_main writes it (eval_policy_all's return value)."""
-    tasks = [
-        {
-            "task_group": suite,
-            "task_id": tid,
-            "metrics": {
-                "sum_rewards": [float(s) for s in succ],
-                "max_rewards": [float(s) for s in succ],
-                "successes": succ,
-                "video_paths": [],
-                "predicted_video_paths": [],
-            },
-        }
-        for tid, succ in per_task.items()
-    ]
-    flat = [s for succ in per_task.values() for s in succ]
-    agg = {"avg_sum_reward": 0.0, "avg_max_reward": 0.0, "pc_success": 100.0 * sum(flat) / len(flat)}
-    return {
-        "per_task": tasks,
-        "per_group": {
-            suite: {**agg, "n_episodes": len(flat), "video_paths": [], "predicted_video_paths": []}
-        },
-        "overall": {**agg, "n_episodes": len(flat), "eval_s": 1.0, "eval_ep_s": 0.1, "video_paths": []},
-    }
-
-
-def _cell_json(policy: str, level: str, suite: str, task_ids: list[int], shard=(0, 1), complete=True) -> dict:
-    """cell.json as the benchmark writes it, with the protocol that ran (here: the level's preset)."""
-    return {
-        "policy": policy,
-        "policy_path": f"/ckpt/{policy}",
-        "policy_info": {"type": "dsvla", "use_inhibitory_gate": GATE[policy], "head_type": "dendritic"},
-        "level": level,
-        "suite": suite,
-        "task_ids": task_ids,
-        "n_episodes_per_task": 5,
-        "shard": list(shard),
-        "protocol": PERTURBATION_PRESETS[level].to_dict(),
-        "seed": 1000,
-        "batch_size": 1,
-        "complete": complete,
-        "wall_s": 1.0,
-    }
-
-
-def _write_cell(folder: Path, meta: dict, eval_info: dict, episodes: list[dict] | None = None) -> None:
-    folder.mkdir(parents=True, exist_ok=True)
-    (folder / "cell.json").write_text(json.dumps(meta))
-    (folder / "eval_info.json").write_text(json.dumps(eval_info))
-    if episodes:
-        (folder / "episodes-task0-env0-pid1.jsonl").write_text(
-            "".join(json.dumps(e) + "\n" for e in episodes)
-        )
-
-
-def _episode(
-    suite: str, task_id: int, seed: int | None, executed: list[list[float]], success_step, loop, inf
-):
-    n = len(executed)
-    return {
-        "format_version": 1,
-        "suite": suite,
-        "task_id": task_id,
-        "level": "d1",
-        "protocol": PERTURBATION_PRESETS["d1"].to_dict(),
-        "env_index": 0,
-        "episode_key": seed,
-        "seeded": seed is not None,
-        "success": success_step is not None,
-        "success_step": success_step,
-        "n_steps": n,
-        "ended_by": "terminated",
-        "truncated": False,
-        "eef_pos_initial": [0.0, 0.0, 0.0],
-        "policy_actions": [[0.0] * 7 for _ in range(n)],
-        "executed_actions": executed,
-        "perturbed": [i == 1 for i in range(n)],
-        "eef_pos": [[0.01 * (i + 1), 0.005 * i, 0.002 * i] for i in range(n)],
-        "loop_ms": loop,
-        "env_ms": [x / 2 for x in loop],
-        "gap_ms": [x / 2 for x in loop],
-        "inference_ms": inf,
-    }
-
-
 def _vec(x0: float, rest: float = 0.0) -> list[float]:
     return [x0] + [rest] * 6
 
 
 # Hand-written episodes of (dsvla, d1).
-EP_A = _episode("libero_goal", 0, 0, [_vec(0), _vec(1), _vec(3)], 3, [100, 200, 300], [50, None, 70])
-EP_B = _episode("libero_object", 0, 0, [[0.0] * 7, [0.7] * 7], 2, [100, 100], [None, None])
-EP_C = _episode("libero_goal", 1, 5, [_vec(0), _vec(-1), _vec(1)], None, [1000, 1000, 1000], [900, 900, 900])
-EP_UNSEEDED = _episode("libero_goal", 0, None, [_vec(0), _vec(9)], 2, [9999, 9999], [9999, 9999])
+EP_A = episode_record("libero_goal", 0, 0, [_vec(0), _vec(1), _vec(3)], 3, [100, 200, 300], [50, None, 70])
+EP_B = episode_record("libero_object", 0, 0, [[0.0] * 7, [0.7] * 7], 2, [100, 100], [None, None])
+EP_C = episode_record(
+    "libero_goal", 1, 5, [_vec(0), _vec(-1), _vec(1)], None, [1000, 1000, 1000], [900, 900, 900]
+)
+EP_UNSEEDED = episode_record("libero_goal", 0, None, [_vec(0), _vec(9)], 2, [9999, 9999], [9999, 9999])
 
 
 def build_bench(root: Path) -> Path:
@@ -149,18 +65,18 @@ def build_bench(root: Path) -> Path:
                 flat = _successes(n_succ, 10)
                 if (policy, level, suite) == ("dsvla", "d1", "libero_goal"):
                     for k, (tid, eps) in enumerate([(0, [EP_A, EP_UNSEEDED]), (1, [EP_C])]):
-                        _write_cell(
+                        write_cell(
                             folder / f"shard-{k}-of-2",
-                            _cell_json(policy, level, suite, [tid], shard=(k, 2)),
-                            _eval_info(suite, {tid: flat[5 * k : 5 * k + 5]}),
+                            cell_json(policy, level, suite, [tid], shard=(k, 2), gate=GATE[policy]),
+                            eval_info_json(suite, {tid: flat[5 * k : 5 * k + 5]}),
                             eps,
                         )
                     continue
                 episodes = [EP_B] if (policy, level, suite) == ("dsvla", "d1", "libero_object") else None
-                _write_cell(
+                write_cell(
                     folder,
-                    _cell_json(policy, level, suite, [0, 1]),
-                    _eval_info(suite, {0: flat[:5], 1: flat[5:]}),
+                    cell_json(policy, level, suite, [0, 1], gate=GATE[policy]),
+                    eval_info_json(suite, {0: flat[:5], 1: flat[5:]}),
                     episodes,
                 )
     return root
@@ -371,8 +287,8 @@ def test_select_episodes_keeps_lowest_seeds_per_task():
 
 def _one_cell(root: Path, **meta_changes) -> Path:
     folder = root / "p" / "none" / "libero_goal"
-    meta = {**_cell_json("dsvla", "none", "libero_goal", [0]), **meta_changes}
-    _write_cell(folder, meta, _eval_info("libero_goal", {0: [True, False]}))
+    meta = {**cell_json("dsvla", "none", "libero_goal", [0]), **meta_changes}
+    write_cell(folder, meta, eval_info_json("libero_goal", {0: [True, False]}))
     return folder
 
 
@@ -406,7 +322,7 @@ def test_cell_json_missing_keys(tmp_path):
 
 def test_eval_info_without_the_suite(tmp_path):
     folder = _one_cell(tmp_path)
-    (folder / "eval_info.json").write_text(json.dumps(_eval_info("libero_10", {0: [True]})))
+    (folder / "eval_info.json").write_text(json.dumps(eval_info_json("libero_10", {0: [True]})))
     with pytest.raises(RecordsError, match=r"eval_info\.json: no per_task results for suite 'libero_goal'"):
         load_cells([tmp_path])
 
@@ -430,10 +346,10 @@ def test_incomplete_cell_warns_or_fails_when_strict(tmp_path, caplog):
 
 def test_duplicate_shard(tmp_path):
     for sub in ("a", "b"):
-        _write_cell(
+        write_cell(
             tmp_path / sub,
-            _cell_json("dsvla", "none", "libero_goal", [0], shard=(0, 2)),
-            _eval_info("libero_goal", {0: [True]}),
+            cell_json("dsvla", "none", "libero_goal", [0], shard=(0, 2)),
+            eval_info_json("libero_goal", {0: [True]}),
         )
     with pytest.raises(RecordsError, match=r"Duplicate shard 0-of-2"):
         load_cells([tmp_path])
@@ -555,7 +471,7 @@ def _override_bench(
             translation_std=std, seed=seed_b if policy == "b" else 0
         )
         meta = {
-            **_cell_json("dsvla", "d2", "libero_goal", [0]),
+            **cell_json("dsvla", "d2", "libero_goal", [0]),
             "policy": policy,
             "protocol": protocol.to_dict(),
         }
@@ -564,8 +480,10 @@ def _override_bench(
         if policy == "b":  # as the benchmark writes it: the run's settings hold the batch size
             del meta["batch_size"]
             meta["settings"] = {"batch_size": batch_b}
-        _write_cell(
-            root / policy / "d2" / "libero_goal", meta, _eval_info("libero_goal", {0: [True, False, True]})
+        write_cell(
+            root / policy / "d2" / "libero_goal",
+            meta,
+            eval_info_json("libero_goal", {0: [True, False, True]}),
         )
     return root
 
@@ -608,8 +526,8 @@ def test_unpaired_runs_are_reported_as_unpaired(tmp_path, changes, reason):
 
 def test_different_tasks_are_not_paired(tmp_path):
     for policy, tasks in (("a", {0: [True, True]}), ("b", {1: [True, False]})):
-        meta = {**_cell_json("dsvla", "none", "libero_goal", list(tasks)), "policy": policy}
-        _write_cell(tmp_path / policy / "none" / "libero_goal", meta, _eval_info("libero_goal", tasks))
+        meta = {**cell_json("dsvla", "none", "libero_goal", list(tasks)), "policy": policy}
+        write_cell(tmp_path / policy / "none" / "libero_goal", meta, eval_info_json("libero_goal", tasks))
     summary = report.summary(load_cells([tmp_path]))
     r = _comparison(summary, "policies", ("a", "none"), ("b", "none"), "libero_goal")
     assert not r["paired"] and "different episodes: 2 only in a/none" in r["unpaired_reason"]
@@ -630,9 +548,9 @@ def test_protocol_from_records_then_preset_with_warning(tmp_path, caplog):
 
 def test_shards_with_different_protocols_are_refused(tmp_path):
     for k, std in enumerate((0.01, 0.05)):
-        meta = _cell_json("dsvla", "d2", "libero_goal", [k], shard=(k, 2))
+        meta = cell_json("dsvla", "d2", "libero_goal", [k], shard=(k, 2))
         meta["protocol"] = PERTURBATION_PRESETS["d2"].replace(translation_std=std).to_dict()
-        _write_cell(tmp_path / f"s{k}", meta, _eval_info("libero_goal", {k: [True]}))
+        write_cell(tmp_path / f"s{k}", meta, eval_info_json("libero_goal", {k: [True]}))
     with pytest.raises(RecordsError, match="ran different perturbation protocols"):
         load_cells([tmp_path])
 
@@ -729,8 +647,8 @@ def test_report_refuses_to_write_into_the_benchmark(bench):
 
 
 def test_reserved_policy_name(tmp_path):
-    meta = {**_cell_json("dsvla", "none", "libero_goal", [0]), "policy": "comparisons"}
-    _write_cell(tmp_path / "c" / "none" / "libero_goal", meta, _eval_info("libero_goal", {0: [True]}))
+    meta = {**cell_json("dsvla", "none", "libero_goal", [0]), "policy": "comparisons"}
+    write_cell(tmp_path / "c" / "none" / "libero_goal", meta, eval_info_json("libero_goal", {0: [True]}))
     with pytest.raises(RecordsError, match="'comparisons' is reserved"):
         report.build_report([tmp_path], tmp_path / "out")
 
