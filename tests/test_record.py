@@ -205,3 +205,76 @@ def test_action_noise_must_be_a_non_negative_std(tmp_path: Path, capsys: pytest.
     assert main([*argv, "--action-noise", "nan", "--no-progress"]) == 2
     assert "action_noise" in capsys.readouterr().err
     assert not (tmp_path / "ds").exists()
+
+
+def test_correlated_noise_keeps_its_std_and_has_the_asked_correlation() -> None:
+    from tests.helpers import RecordingEnv
+
+    horizon = 20000
+    inner = RecordingEnv(max_episode_steps=horizon)
+    env = perturb_executed_actions(inner, "none", 0.2, horizon, seed=5, correlation=0.9)
+    env.reset(seed=1)
+    command = np.array([0.1, -0.2, 0.0, 0.01, 0.0, -0.02, 1.0], dtype=np.float32)
+    for _ in range(horizon):
+        env.step(command.copy())
+    executed = np.stack(inner.actions)
+    noise = executed[:, :3] - command[:3]
+    assert np.allclose(noise.std(axis=0), 0.2, atol=0.02)
+    lag1 = [np.corrcoef(noise[:-1, d], noise[1:, d])[0, 1] for d in range(3)]
+    lag5 = [np.corrcoef(noise[:-5, d], noise[5:, d])[0, 1] for d in range(3)]
+    assert np.allclose(lag1, 0.9, atol=0.02)
+    assert np.allclose(lag5, 0.9**5, atol=0.05)  # AR(1): correlation rho**k at lag k
+    assert np.array_equal(executed[:, 3:], np.broadcast_to(command[3:], (horizon, 4)))
+
+
+def test_correlated_noise_is_reproducible_per_reset_seed_and_clipped() -> None:
+    from lerobot_dsvla.envs.action_noise import CorrelatedTranslationNoise
+    from tests.helpers import RecordingEnv
+
+    def executed(reset_seed: int, base_seed: int = 3) -> np.ndarray:
+        inner = RecordingEnv(max_episode_steps=50)
+        env = CorrelatedTranslationNoise(inner, std=0.5, rho=0.8, seed=base_seed)
+        env.reset(seed=reset_seed)
+        for _ in range(50):
+            env.step(np.array([0.9, -0.9, 0.0, 0, 0, 0, -1.0], dtype=np.float32))
+        return np.stack(inner.actions)
+
+    first = executed(7)
+    assert np.array_equal(first, executed(7))
+    assert not np.array_equal(first, executed(8))
+    assert not np.array_equal(first, executed(7, base_seed=4))
+    assert first[:, :3].max() <= 1.0 and first[:, :3].min() >= -1.0
+    assert (first[:, 0] == 1.0).any() and (first[:, 1] == -1.0).any()  # 0.9 + noise does get clipped
+
+
+@pytest.mark.parametrize(
+    ("std", "rho", "message"),
+    [
+        (0.0, 0.5, "std must be a positive"),
+        (0.3, 1.0, r"rho must be in \[0, 1\)"),
+        (0.3, -0.1, "rho must be"),
+    ],
+)
+def test_correlated_noise_rejects_bad_settings(std: float, rho: float, message: str) -> None:
+    from lerobot_dsvla.envs.action_noise import CorrelatedTranslationNoise
+    from tests.helpers import RecordingEnv
+
+    with pytest.raises(ValueError, match=message):
+        CorrelatedTranslationNoise(RecordingEnv(), std=std, rho=rho)
+    with pytest.raises(ValueError, match="7-d Box action space"):
+        CorrelatedTranslationNoise(RecordingEnv(action_dim=6), std=0.3, rho=0.5)
+
+
+def test_noise_correlation_must_be_below_one(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    argv = [
+        "--suite",
+        "libero_object",
+        "--task-ids",
+        "0",
+        "--output-dir",
+        str(tmp_path / "ds"),
+        "--no-progress",
+    ]
+    assert main([*argv, "--action-noise", "0.3", "--action-noise-correlation", "1"]) == 2
+    assert "action_noise_correlation must be in [0, 1)" in capsys.readouterr().err
+    assert not (tmp_path / "ds").exists()

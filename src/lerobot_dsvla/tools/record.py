@@ -169,6 +169,7 @@ def record_dataset(
     repo_id: str = DEFAULT_REPO_ID,
     perturb: str = "none",
     action_noise: float = 0.0,
+    action_noise_correlation: float = 0.0,
     max_steps: int | None = None,
     assets_dir: str | Path | None = None,
     seed: int = 0,
@@ -193,6 +194,9 @@ def record_dataset(
             ``PERTURBATION_LEVELS``); the recorded action is always the expert's own command.
         action_noise: Std of Gaussian noise added to the executed translation (dims 0-2, action
             units) at every step; the recorded action stays the expert's command. 0 disables it.
+        action_noise_correlation: Step-to-step correlation of that noise in ``[0, 1)``: 0 draws it
+            afresh every step, 0.9 holds an offset for about 10 steps so the arm drifts as a
+            policy's errors would (:class:`~lerobot_dsvla.envs.action_noise.CorrelatedTranslationNoise`).
         max_steps: Policy-step limit per episode; defaults to the suite's horizon (``PAPER_HORIZONS``).
         assets_dir: LIBERO assets folder (see :func:`~lerobot_dsvla.envs.libero_setup.prepare_libero`).
         seed: Base seed; episode ``i`` (counted over the whole run) resets with ``seed + i``.
@@ -219,6 +223,11 @@ def record_dataset(
         raise ValueError(f"perturb must be one of {', '.join(PERTURBATION_LEVELS)}, got {perturb!r}.")
     if not np.isfinite(action_noise) or action_noise < 0:
         raise ValueError(f"action_noise must be a finite std >= 0 (action units), got {action_noise!r}.")
+    if not np.isfinite(action_noise_correlation) or not 0 <= action_noise_correlation < 1:
+        raise ValueError(
+            f"action_noise_correlation must be in [0, 1) (0: fresh noise every step), got "
+            f"{action_noise_correlation!r}."
+        )
     if episodes_per_task < 1:
         raise ValueError(f"episodes_per_task must be >= 1, got {episodes_per_task}.")
     if image_size < 8:
@@ -272,7 +281,9 @@ def record_dataset(
         for task_id in task_ids:
             (make_base,) = env_cfg.base_env_fns(suite_obj, suite, task_id, n_envs=1)
             base = make_base()
-            env = perturb_executed_actions(base, perturb, action_noise, horizon, seed)
+            env = perturb_executed_actions(
+                base, perturb, action_noise, horizon, seed, correlation=action_noise_correlation
+            )
             instruction = base.task_description
             try:
                 for k in range(episodes_per_task):
@@ -330,7 +341,9 @@ def record_dataset(
     return summary
 
 
-def perturb_executed_actions(base: Any, perturb: str, action_noise: float, horizon: int, seed: int) -> Any:
+def perturb_executed_actions(
+    base: Any, perturb: str, action_noise: float, horizon: int, seed: int, correlation: float = 0.0
+) -> Any:
     """Wrap ``base`` so that its executed actions carry the requested perturbations.
 
     Args:
@@ -340,14 +353,19 @@ def perturb_executed_actions(base: Any, perturb: str, action_noise: float, horiz
             applied innermost, so a level's overrides are noisy too, as the policy's would be.
         horizon: Episode length in policy steps (the noise lasts all of it).
         seed: Base seed of the noise's generator (combined with each reset's seed).
+        correlation: Step-to-step correlation of ``action_noise`` (0: independent draws, as the
+            perturbation wrapper makes them; > 0: an AR(1) drift of the same per-step std).
 
     Returns:
         ``base`` itself when nothing is perturbed, else the wrapped env.
     """
+    from lerobot_dsvla.envs.action_noise import CorrelatedTranslationNoise
     from lerobot_dsvla.envs.perturbation import ActionPerturbationWrapper, PerturbationProtocol
 
     env: Any = base
-    if action_noise > 0:
+    if action_noise > 0 and correlation > 0:
+        env = CorrelatedTranslationNoise(env, std=action_noise, rho=correlation, seed=seed)
+    elif action_noise > 0:
         noise = PerturbationProtocol(start=0, length=horizon, translation_std=action_noise, seed=seed)
         env = ActionPerturbationWrapper(env, noise, horizon=horizon)
     if perturb != "none":
@@ -394,6 +412,15 @@ def build_parser() -> argparse.ArgumentParser:
         ),
     )
     parser.add_argument(
+        "--action-noise-correlation",
+        type=float,
+        default=0.0,
+        help=(
+            "Step-to-step correlation of --action-noise in [0, 1): 0 draws it afresh every step; 0.9 "
+            "holds an offset for about 10 steps, so the arm drifts as a policy's errors do (default 0)."
+        ),
+    )
+    parser.add_argument(
         "--max-steps", type=int, default=None, help="Step limit per episode (default: the suite's horizon)."
     )
     parser.add_argument(
@@ -432,6 +459,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             repo_id=args.repo_id,
             perturb=args.perturb,
             action_noise=args.action_noise,
+            action_noise_correlation=args.action_noise_correlation,
             max_steps=args.max_steps,
             assets_dir=args.assets_dir,
             seed=args.seed,
