@@ -26,8 +26,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
-import platform
 import resource
 import statistics
 import sys
@@ -43,6 +41,8 @@ _REPO = Path(__file__).resolve().parents[1]
 if str(_REPO) not in sys.path:  # for tests.helpers when run as `python benchmarks/bench_full_scale.py`
     sys.path.insert(0, str(_REPO))
 
+from bench_common import machine_line, print_result  # noqa: E402
+
 from lerobot_dsvla import DSVLAConfig  # noqa: E402
 from lerobot_dsvla.policies.dsvla.modeling_dsvla import DSVLAPolicy  # noqa: E402
 from lerobot_dsvla.tools.tiny_backbone import write_qwen2_5_vl_3b_standin, write_tiny_backbone  # noqa: E402
@@ -51,15 +51,6 @@ from tests.helpers import libero_policy_features, random_batch  # noqa: E402
 PAPER_PRESET = _REPO / "configs" / "policy" / "dsvla_paper.json"
 GPU_SIZES_GB = (24, 40, 48, 80, 141)
 GIB = 1024**3
-
-
-def machine_line() -> str:
-    """One line describing the machine and torch's threading."""
-    gpu = torch.cuda.get_device_name(0) if torch.cuda.is_available() else "no GPU"
-    return (
-        f"machine: processor={platform.processor() or platform.machine()!r}, os.cpu_count()={os.cpu_count()}, "
-        f"{gpu}, torch {torch.__version__}, torch threads={torch.get_num_threads()}"
-    )
 
 
 def paper_config(backbone: Path, image_size: int = 224, **overrides: Any) -> DSVLAConfig:
@@ -354,11 +345,7 @@ def main(argv: list[str] | None = None) -> None:
     params = result.get("params") or {"total": 3_754_622_976 + 17_737_738 + 20_000_000}
     patches = (224 // 14) ** 2
     result["gpu_memory_gb"] = memory_model(params, int(result.get("sequence_tokens", 160)), patches)
-    if args.json:
-        print(json.dumps(result, indent=2))
-        return
-    for key, value in result.items():
-        print(f"{key}: {json.dumps(value, indent=2) if isinstance(value, dict) else value}")
+    print_result(result, args.json)
 
 
 if __name__ == "__main__":

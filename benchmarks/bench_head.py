@@ -24,11 +24,6 @@ Example:
 from __future__ import annotations
 
 import argparse
-import contextlib
-import io
-import json
-import os
-import platform
 import statistics
 import time
 from collections.abc import Callable
@@ -36,21 +31,13 @@ from typing import Any
 
 import torch
 import torch.nn.functional as F
+from bench_common import machine_line, run_and_report
 from torch import Tensor, nn
 
 from lerobot_dsvla.neurons.dhlif import dhlif_step
 from lerobot_dsvla.policies.dsvla.action_heads import DendriticSpikingHead, MLPActionHead
 
 Runner = Callable[[], Tensor]
-
-
-def machine_line() -> str:
-    """One line describing the machine and torch's threading."""
-    return (
-        f"machine: processor={platform.processor() or platform.machine()!r}, os.cpu_count()={os.cpu_count()}, "
-        f"torch {torch.__version__}, torch threads={torch.get_num_threads()}, "
-        f"OMP_NUM_THREADS={os.environ.get('OMP_NUM_THREADS', 'unset')}"
-    )
 
 
 def run_head(head: nn.Module, rounds: list[Tensor]) -> Tensor:
@@ -221,12 +208,7 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--rounds", type=int, default=2, help="prediction rounds, state carried")
     parser.add_argument("--json", action="store_true", help="print one JSON object instead of the table")
     args = parser.parse_args(argv)
-    if args.json:
-        with contextlib.redirect_stdout(io.StringIO()):
-            result = run(args)
-        print(json.dumps(result, indent=2))
-    else:
-        run(args)
+    run_and_report(run, args, args.json)
 
 
 # Short JSON keys of the table rows (``--json``).

@@ -18,11 +18,6 @@ Example:
 from __future__ import annotations
 
 import argparse
-import contextlib
-import io
-import json
-import os
-import platform
 import statistics
 import sys
 import tempfile
@@ -37,6 +32,8 @@ _REPO = Path(__file__).resolve().parents[1]
 if str(_REPO) not in sys.path:  # for tests.helpers when run as `python benchmarks/bench_train_step.py`
     sys.path.insert(0, str(_REPO))
 
+from bench_common import machine_line, run_and_report  # noqa: E402
+
 from lerobot_dsvla import DSVLAConfig  # noqa: E402
 from lerobot_dsvla.policies.dsvla.modeling_dsvla import DSVLAPolicy  # noqa: E402
 from lerobot_dsvla.tools.quickstart import TINY_CPU_POLICY  # noqa: E402
@@ -44,15 +41,6 @@ from lerobot_dsvla.tools.tiny_backbone import write_tiny_backbone  # noqa: E402
 from tests.helpers import libero_policy_features, random_batch  # noqa: E402
 
 HEADS: tuple[str, ...] = ("dendritic", "lif", "mlp")
-
-
-def machine_line() -> str:
-    """One line describing the machine and torch's threading."""
-    return (
-        f"machine: processor={platform.processor() or platform.machine()!r}, os.cpu_count()={os.cpu_count()}, "
-        f"torch {torch.__version__}, torch threads={torch.get_num_threads()}, "
-        f"OMP_NUM_THREADS={os.environ.get('OMP_NUM_THREADS', 'unset')}"
-    )
 
 
 def build_policy(backbone: Path, head_type: str) -> DSVLAPolicy:
@@ -119,12 +107,7 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--image-size", type=int, default=64, help="camera height and width in the batch")
     parser.add_argument("--json", action="store_true", help="print one JSON object instead of the table")
     args = parser.parse_args(argv)
-    if args.json:
-        with contextlib.redirect_stdout(io.StringIO()):
-            result = run(args)
-        print(json.dumps(result, indent=2))
-    else:
-        run(args)
+    run_and_report(run, args, args.json)
 
 
 def run(args: argparse.Namespace) -> dict[str, Any]:

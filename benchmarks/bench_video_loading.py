@@ -25,9 +25,7 @@ from __future__ import annotations
 import argparse
 import contextlib
 import io
-import json
 import os
-import platform
 import random
 import statistics
 import sys
@@ -37,6 +35,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+from bench_common import machine_line, print_result
 
 _REPO = Path(__file__).resolve().parents[1]
 if str(_REPO) not in sys.path:
@@ -178,17 +177,13 @@ def main(argv: list[str] | None = None) -> None:
             written_s = time.perf_counter() - t0
             result = bench(root, args.samples, args.seed)
     result = {
-        "machine": f"processor={platform.processor() or platform.machine()!r}, os.cpu_count()={os.cpu_count()}",
+        "machine": machine_line(),
         "dataset": f"{args.episodes} episodes x {args.length} frames, two {args.image_size}x{args.image_size} "
         "MP4 cameras, LIBERO features",
         "write_s": round(written_s, 1),
         **result,
     }
-    if args.json:
-        print(json.dumps(result, indent=2))
-        return
-    for key, value in result.items():
-        print(f"{key}: {value}")
+    print_result(result, args.json)
 
 
 if __name__ == "__main__":

@@ -24,11 +24,7 @@ from __future__ import annotations
 
 import argparse
 import atexit
-import contextlib
-import io
-import json
 import os
-import platform
 import shutil
 import statistics
 import tempfile
@@ -39,6 +35,7 @@ from typing import Any
 
 import gymnasium as gym
 import numpy as np
+from bench_common import machine_line, run_and_report
 
 _DEFAULT_ASSETS = Path(__file__).resolve().parents[2] / "shared" / "libero-assets"
 
@@ -52,17 +49,6 @@ def set_env_defaults() -> None:
         folder = tempfile.mkdtemp(prefix="dsvla-bench-libero-config-")
         atexit.register(shutil.rmtree, folder, ignore_errors=True)
         os.environ["LIBERO_CONFIG_PATH"] = folder
-
-
-def machine_line() -> str:
-    """One line describing the machine and threading."""
-    import torch
-
-    return (
-        f"machine: processor={platform.processor() or platform.machine()!r}, os.cpu_count()={os.cpu_count()}, "
-        f"torch {torch.__version__}, torch threads={torch.get_num_threads()}, "
-        f"OMP_NUM_THREADS={os.environ.get('OMP_NUM_THREADS', 'unset')}, MUJOCO_GL={os.environ['MUJOCO_GL']}"
-    )
 
 
 def random_actions(rng: np.random.Generator, n: int) -> list[np.ndarray]:
@@ -272,17 +258,12 @@ def main(argv: list[str] | None = None) -> None:
     args = parser.parse_args(argv)
 
     set_env_defaults()
-    if args.json:
-        with contextlib.redirect_stdout(io.StringIO()):
-            result = run(args)
-        print(json.dumps(result, indent=2))
-    else:
-        run(args)
+    run_and_report(run, args, args.json)
 
 
 def run(args: argparse.Namespace) -> dict[str, Any]:
     """Both parts, printing the tables; returns the medians for ``--json``."""
-    result: dict[str, Any] = {"machine": machine_line()}
+    result: dict[str, Any] = {"machine": machine_line("MUJOCO_GL")}
     print(result["machine"])
     plain_step_s = None
     if not args.skip_libero:

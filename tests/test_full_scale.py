@@ -30,6 +30,9 @@ REPO = Path(__file__).resolve().parents[1]
 
 
 def load_benchmark(name: str):
+    """A script of benchmarks/ as a module, with that folder importable as when the script runs."""
+    if str(REPO / "benchmarks") not in sys.path:
+        sys.path.insert(0, str(REPO / "benchmarks"))
     spec = importlib.util.spec_from_file_location(name, REPO / "benchmarks" / f"{name}.py")
     module = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(module)
