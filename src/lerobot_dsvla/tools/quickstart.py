@@ -53,9 +53,11 @@ class QuickstartConfig:
     task_id: int = 0
     demos: int = 20
     demo_noise: float = 0.3
+    demo_noise_correlation: float = 0.0
     image_size: int = 64
     train_steps: int = 2000
     batch_size: int = 16
+    train_workers: int = 0
     eval_episodes: int = 10
     expert_episodes: int = 5
     levels: list[str] = field(default_factory=lambda: list(DEFAULT_LEVELS))
@@ -117,6 +119,7 @@ def train_arguments(config: QuickstartConfig, backbone: Path, data: Path, train_
         steps=config.train_steps,
         batch_size=config.batch_size,
         seed=config.seed,
+        num_workers=config.train_workers,
     )
 
 
@@ -130,6 +133,7 @@ def tiny_train_arguments(
     steps: int,
     batch_size: int,
     seed: int,
+    num_workers: int = 0,
 ) -> list[str]:
     """``lerobot-train`` arguments for a policy config on a local dataset, on the CPU, offline.
 
@@ -142,6 +146,8 @@ def tiny_train_arguments(
         steps: Training steps; one checkpoint is saved at the end.
         batch_size: Batch size.
         seed: Training seed.
+        num_workers: Data-loading processes beside the training process (LeRobot's
+            ``--num_workers``; 0 loads in the training process).
     """
     return [
         *[f"--policy.{key}={cli_value(value)}" for key, value in policy.items()],
@@ -153,7 +159,7 @@ def tiny_train_arguments(
         f"--batch_size={batch_size}",
         f"--save_freq={steps}",
         f"--log_freq={max(1, steps // 20)}",
-        "--num_workers=0",
+        f"--num_workers={num_workers}",
         "--wandb.enable=false",
         f"--seed={seed}",
     ]
@@ -252,6 +258,7 @@ def run_quickstart(config: QuickstartConfig) -> dict[str, float]:
             assets_dir=config.assets_dir,
             seed=config.seed + 10_000,
             action_noise=config.demo_noise,
+            action_noise_correlation=config.demo_noise_correlation,
             # LIBERO's fixed initial states make a soft reset equivalent and skip rebuilding the scene.
             hard_reset=False,
         )
@@ -262,6 +269,7 @@ def run_quickstart(config: QuickstartConfig) -> dict[str, float]:
             n_saved=summary.n_saved,
             n_failed=summary.n_failed,
             action_noise=config.demo_noise,
+            action_noise_correlation=config.demo_noise_correlation,
         )
         print(
             f"[data] {summary.n_saved} demonstrations saved, {summary.n_failed} failed expert episodes dropped"
@@ -373,9 +381,24 @@ def build_parser() -> argparse.ArgumentParser:
             f"(lerobot-dsvla-record --action-noise; default {defaults.demo_noise}, 0 for clean demos)."
         ),
     )
+    parser.add_argument(
+        "--demo-noise-correlation",
+        type=float,
+        default=defaults.demo_noise_correlation,
+        help=(
+            "Step-to-step correlation of that noise (lerobot-dsvla-record --action-noise-correlation; "
+            f"default {defaults.demo_noise_correlation}; 0 draws it afresh every step)."
+        ),
+    )
     parser.add_argument("--image-size", type=int, default=defaults.image_size, help="Camera resolution.")
     parser.add_argument("--train-steps", type=int, default=defaults.train_steps)
     parser.add_argument("--batch-size", type=int, default=defaults.batch_size)
+    parser.add_argument(
+        "--train-workers",
+        type=int,
+        default=defaults.train_workers,
+        help=f"Data-loading processes of lerobot-train (--num_workers; default {defaults.train_workers}).",
+    )
     parser.add_argument(
         "--eval-episodes", type=int, default=defaults.eval_episodes, help="Held-out episodes per level."
     )
@@ -430,9 +453,11 @@ def main(argv: Sequence[str] | None = None) -> int:
         task_id=args.task_id,
         demos=args.demos,
         demo_noise=args.demo_noise,
+        demo_noise_correlation=args.demo_noise_correlation,
         image_size=args.image_size,
         train_steps=args.train_steps,
         batch_size=args.batch_size,
+        train_workers=args.train_workers,
         eval_episodes=args.eval_episodes,
         expert_episodes=args.expert_episodes,
         levels=[lv.strip() for lv in args.levels.split(",") if lv.strip()],

@@ -74,6 +74,7 @@ class StudyConfig:
         task_ids: Tasks to record and evaluate (expert-supported ones; see ``experts``).
         demos_per_task: Expert demonstrations per task and demonstration level.
         demo_noise: Std of the noise injected into the executed translation while recording.
+        demo_noise_correlation: Step-to-step correlation of that noise (0: fresh every step).
         demo_perturb: Perturbation levels to record demonstrations under, besides clean ones.
         variants: Name -> overrides of the tiny policy preset.
         seeds: Training seeds; each variant is trained once per seed.
@@ -94,6 +95,7 @@ class StudyConfig:
     task_ids: list[int] = field(default_factory=lambda: [0])
     demos_per_task: int = 20
     demo_noise: float = 0.3
+    demo_noise_correlation: float = 0.0
     demo_perturb: list[str] = field(default_factory=list)
     variants: dict[str, dict[str, Any]] = field(default_factory=lambda: dict(HEAD_STUDY_VARIANTS))
     seeds: list[int] = field(default_factory=lambda: [1000])
@@ -155,6 +157,7 @@ def _record(config: StudyConfig, data_dir: Path) -> dict[str, Any]:
             seed=config.eval_seed + 10_000 + 1000 * index,
             perturb=level,
             action_noise=config.demo_noise,
+            action_noise_correlation=config.demo_noise_correlation,
             hard_reset=False,
             progress=False,
         )
@@ -330,6 +333,12 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--demos-per-task", type=int, default=defaults.demos_per_task)
     parser.add_argument("--demo-noise", type=float, default=defaults.demo_noise, help="Injected noise std.")
     parser.add_argument(
+        "--demo-noise-correlation",
+        type=float,
+        default=defaults.demo_noise_correlation,
+        help="Step-to-step correlation of the injected noise (AR(1); 0: fresh every step).",
+    )
+    parser.add_argument(
         "--demo-perturb",
         default="",
         help="Comma-separated levels to also record demonstrations under (e.g. d1,d2); empty: none.",
@@ -377,6 +386,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             task_ids=args.task_ids,
             demos_per_task=args.demos_per_task,
             demo_noise=args.demo_noise,
+            demo_noise_correlation=args.demo_noise_correlation,
             demo_perturb=[lv.strip() for lv in args.demo_perturb.split(",") if lv.strip()],
             variants=variants,
             seeds=args.seeds,
