@@ -27,6 +27,7 @@ from typing import Any
 from bench_common import machine_line, print_result
 
 REPO = Path(__file__).resolve().parents[1]
+PYTEST = [sys.executable, "-m", "pytest", "-q", "-p", "no:cacheprovider"]
 
 
 def tree_env(tree: Path) -> dict[str, str]:
@@ -38,18 +39,7 @@ def tree_env(tree: Path) -> dict[str, str]:
 
 def collect(tree: Path, marker: str) -> list[str]:
     """Node ids of the tests ``pytest -m marker`` selects in ``tree``."""
-    command = [
-        sys.executable,
-        "-m",
-        "pytest",
-        "-q",
-        "-p",
-        "no:cacheprovider",
-        "--collect-only",
-        "-m",
-        marker,
-        "tests",
-    ]
+    command = [*PYTEST, "--collect-only", "-m", marker, "tests"]
     result = subprocess.run(command, cwd=tree, env=tree_env(tree), capture_output=True, text=True)
     return [line for line in result.stdout.splitlines() if line.startswith("tests/") and "::" in line]
 
@@ -64,17 +54,7 @@ def run_selection(tree: Path, marker: str, workers: int, ids: list[str] | None =
         RuntimeError: pytest failed; its last output lines are in the message.
     """
     env = tree_env(tree)
-    command = [
-        sys.executable,
-        "-m",
-        "pytest",
-        "-q",
-        "-p",
-        "no:cacheprovider",
-        "-m",
-        marker,
-        *(ids or ["tests"]),
-    ]
+    command = [*PYTEST, "-m", marker, *(ids or ["tests"])]
     if workers > 0:
         command += ["-n", str(workers), "--dist", "worksteal"]  # as scripts/test.sh runs them
     start = time.perf_counter()
