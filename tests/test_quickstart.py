@@ -59,3 +59,29 @@ def test_assets_default_to_a_sibling_shared_folder(tmp_path, monkeypatch):
     assert default_assets_dir() == str((tmp_path / "shared" / "libero-assets").resolve())
     monkeypatch.setenv(ASSETS_ENV_VAR, "/somewhere/else")
     assert default_assets_dir() is None  # the env reads the variable itself
+
+
+def test_noise_correlation_and_train_workers_reach_their_stages(tmp_path, monkeypatch):
+    """--demo-noise-correlation reaches the recorder, --train-workers lerobot-train's --num_workers."""
+    import lerobot_dsvla.tools.record as record
+    from lerobot_dsvla.tools.quickstart import QuickstartConfig, train_arguments
+
+    class RecorderCalledError(Exception):
+        pass
+
+    seen: dict = {}
+
+    def fake_record(*args, **kwargs):
+        seen.update(kwargs)
+        raise RecorderCalledError
+
+    monkeypatch.setattr(record, "record_dataset", fake_record)
+    argv = ["--output-dir", str(tmp_path / "qs"), "--demo-noise", "0.2", "--demo-noise-correlation", "0.9"]
+    with pytest.raises(RecorderCalledError):
+        main(argv)
+    assert seen["action_noise"] == 0.2 and seen["action_noise_correlation"] == 0.9
+    config = QuickstartConfig(output_dir=tmp_path, train_workers=1)
+    arguments = train_arguments(config, tmp_path / "backbone", tmp_path / "data", tmp_path / "train")
+    assert "--num_workers=1" in arguments and "--num_workers=0" not in arguments
+    default = train_arguments(QuickstartConfig(output_dir=tmp_path), tmp_path, tmp_path, tmp_path / "t")
+    assert "--num_workers=0" in default
