@@ -278,3 +278,110 @@ def test_noise_correlation_must_be_below_one(tmp_path: Path, capsys: pytest.Capt
     assert main([*argv, "--action-noise", "0.3", "--action-noise-correlation", "1"]) == 2
     assert "action_noise_correlation must be in [0, 1)" in capsys.readouterr().err
     assert not (tmp_path / "ds").exists()
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "message"),
+    [
+        ({"expert_share": 1.5, "policy_path": "x"}, "expert_share must be a probability in [0, 1]"),
+        ({"expert_share": 0.5}, "apply only when a policy drives: pass policy_path"),
+        ({"policy_overrides": {"n_action_steps": 1}}, "apply only when a policy drives"),
+    ],
+)
+def test_policy_options_are_checked_before_recording(tmp_path: Path, kwargs, message) -> None:
+    with pytest.raises(ValueError, match=message.replace("[", r"\[").replace("]", r"\]")):
+        record_dataset("libero_object", [0], tmp_path / "ds", **kwargs)
+    assert not (tmp_path / "ds").exists()
+
+
+def test_policy_must_be_a_checkpoint(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    (tmp_path / "not_a_checkpoint").mkdir()
+    argv = [*BASE_ARGS, "--output-dir", str(tmp_path / "ds"), "--policy", str(tmp_path / "not_a_checkpoint")]
+    assert main(argv) == 2
+    err = capsys.readouterr().err
+    assert "is not a policy checkpoint (no config.json)" in err and "pretrained_model" in err
+    assert not (tmp_path / "ds").exists()
+    assert main([*argv[:-2], "--policy-override", "n_action_steps"]) == 2
+    assert "--policy-override: 'n_action_steps' is not KEY=VALUE" in capsys.readouterr().err
+
+
+def with_batch_axis(tree):
+    """A one-env vector env's observation: a leading axis on every array of the nested dict."""
+    return (
+        {k: with_batch_axis(v) for k, v in tree.items()} if isinstance(tree, dict) else np.asarray(tree)[None]
+    )
+
+
+def independent_policy_rollout(steps: int, seed: int) -> tuple[np.ndarray, np.ndarray]:
+    """States the committed tiny checkpoint visits when it drives ``libero_object`` task 0 from
+    initial state 0, and the scripted expert's command at each: LeRobot's eval steps, written out."""
+    from lerobot.envs.libero import _get_suite
+    from lerobot.envs.utils import preprocess_observation
+    from lerobot.policies.factory import make_pre_post_processors
+
+    from lerobot_dsvla.envs.configs import LiberoPerturbedEnvConfig
+    from lerobot_dsvla.experts import ScriptedExpert, raw_observation
+    from lerobot_dsvla.policies.dsvla.modeling_dsvla import DSVLAPolicy
+    from tests.artifacts.make_dsvla_tiny import ARTIFACT
+
+    cfg = LiberoPerturbedEnvConfig(
+        task="libero_object", observation_height=IMAGE_SIZE, observation_width=IMAGE_SIZE, hard_reset=False
+    )
+    env_pre, _ = cfg.get_env_processors()
+    policy = DSVLAPolicy.from_pretrained(ARTIFACT).eval()
+    pre, post = make_pre_post_processors(policy.config, pretrained_path=str(ARTIFACT))
+    (make_env,) = cfg.base_env_fns(_get_suite("libero_object"), "libero_object", 0, n_envs=1)
+    env = make_env()
+    env.init_state_id = 0
+    obs, _ = env.reset(seed=seed)
+    policy.reset()
+    expert = ScriptedExpert.from_env(env)
+    states, labels = [], []
+    try:
+        for _ in range(steps):
+            labels.append(expert.act(raw_observation(env)))
+            batch = preprocess_observation(with_batch_axis(obs))
+            batch["task"] = [env.task_description]
+            batch = env_pre(batch)
+            states.append(batch["observation.state"][0].numpy())
+            with torch.inference_mode():
+                action = post(policy.select_action(pre(batch)))
+            obs, *_ = env.step(action[0].numpy())
+    finally:
+        env.close()
+    return np.stack(states), np.stack(labels)
+
+
+@pytest.mark.libero
+def test_policy_drives_while_the_expert_labels(libero_assets: Path, tmp_path: Path) -> None:
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    from tests.artifacts.make_dsvla_tiny import ARTIFACT
+
+    steps, common = 6, {"episodes_per_task": 1, "image_size": IMAGE_SIZE, "max_steps": 6}
+    common |= {"repo_id": REPO_ID, "hard_reset": False, "progress": False, "seed": 0}
+
+    def recorded(root: Path) -> tuple[np.ndarray, np.ndarray]:
+        data = LeRobotDataset(REPO_ID, root=root).hf_dataset
+        return tuple(
+            np.stack([np.asarray(row[key]) for row in data]) for key in ("observation.state", "action")
+        )
+
+    summary = record_dataset("libero_object", [0], tmp_path / "policy", policy_path=ARTIFACT, **common)
+    # Six steps cannot finish the task: the episode failed and is kept, as policy-driven ones are.
+    assert (summary.n_saved, summary.n_failed, summary.kept_failed) == (1, 1, True)
+    assert summary.episode_lengths == [steps]
+    states, labels = recorded(tmp_path / "policy")
+    expected_states, expected_labels = independent_policy_rollout(steps, seed=0)
+    np.testing.assert_allclose(states, expected_states, atol=1e-5)  # the policy moved the arm
+    np.testing.assert_allclose(labels, expected_labels, atol=1e-6)  # the expert labelled each state
+
+    # With expert_share=1 the policy is asked but never executed: the expert's own episode.
+    record_dataset(
+        "libero_object", [0], tmp_path / "share1", policy_path=ARTIFACT, expert_share=1.0, **common
+    )
+    record_dataset("libero_object", [0], tmp_path / "expert", keep_failed=True, **common)
+    share1, expert = recorded(tmp_path / "share1"), recorded(tmp_path / "expert")
+    np.testing.assert_array_equal(share1[0], expert[0])
+    np.testing.assert_array_equal(share1[1], expert[1])
+    assert not np.allclose(states[-1], expert[0][-1], atol=1e-4)  # and the policy's path differs

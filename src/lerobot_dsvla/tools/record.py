@@ -9,7 +9,7 @@ recorded pixels (rotated 180 degrees) and the 8-d state are exactly what a polic
 (8 float32: eef position, axis-angle, two gripper finger joints), ``action`` (7 float32) and the
 instruction as ``task``; 20 fps.
 
-Only successful episodes are saved; failures are counted and reported. With ``--perturb`` the
+Only successful expert episodes are saved; failures are counted and reported. With ``--perturb`` the
 executed actions pass through :class:`~lerobot_dsvla.envs.ActionPerturbationWrapper`, while the
 *recorded* action stays the expert's own command: the dataset then shows how the expert recovers
 from perturbations, never the corrupted actions themselves.
@@ -20,9 +20,16 @@ the manner of DART, Laskey et al. 2017). A policy cloned from clean demonstratio
 the expert's smooth path and has no example of returning to it once its own small errors push it
 off; noisy executions give it those examples at no labelling cost.
 
+``--policy CKPT`` lets a trained policy drive instead, while the expert still labels every state
+(DAgger-style relabelling; ``--expert-share P`` executes the expert's command on a fraction P of
+the steps). Those episodes are saved whether or not they succeed; merge them with the original
+demonstrations (LeRobot's ``lerobot-edit-dataset --operation.type merge``) and train again.
+
 Example:
     lerobot-dsvla-record --suite libero_object --task-ids 0 --episodes-per-task 5 \\
         --output-dir data/libero_object_expert --image-size 128
+    lerobot-dsvla-record --suite libero_object --task-ids 0 --episodes-per-task 10 --image-size 64 \\
+        --policy outputs/train/run/checkpoints/last/pretrained_model --output-dir data/relabelled
 """
 
 from __future__ import annotations
@@ -57,13 +64,14 @@ class RecordSummary:
     """What :func:`record_dataset` did.
 
     Attributes:
-        n_saved: Successful episodes written to the dataset.
-        n_failed: Expert episodes that did not succeed (not saved).
+        n_saved: Episodes written to the dataset.
+        n_failed: Episodes that did not succeed (saved only with ``keep_failed``).
         root: Dataset root folder.
         repo_id: Dataset repo id.
         wall_time_s: Total wall time, seconds.
         episode_lengths: Frames of each saved episode.
         failures: ``(task_id, init_state)`` of each failed episode.
+        kept_failed: Whether failed episodes were saved too.
     """
 
     n_saved: int
@@ -73,6 +81,7 @@ class RecordSummary:
     wall_time_s: float
     episode_lengths: list[int] = field(default_factory=list)
     failures: list[tuple[int, int]] = field(default_factory=list)
+    kept_failed: bool = False
 
 
 def dataset_features(image_size: int, use_videos: bool = False) -> dict[str, dict[str, Any]]:
@@ -106,12 +115,21 @@ class _PolicyView:
         self._preprocessor, _ = env_cfg.get_env_processors()
 
     def __call__(self, obs: dict[str, Any], task: str) -> dict[str, np.ndarray]:
-        import torch
+        return self.frame(self.process(obs, task))
+
+    def process(self, obs: dict[str, Any], task: str) -> dict[str, Any]:
+        """The one-env batch ``lerobot-eval`` hands the policy's preprocessor."""
         from lerobot.envs.utils import preprocess_observation
 
         processed = preprocess_observation(_batch(obs))
         processed["task"] = [task]
-        processed = self._preprocessor(processed)
+        return self._preprocessor(processed)
+
+    @staticmethod
+    def frame(processed: dict[str, Any]) -> dict[str, np.ndarray]:
+        """A dataset frame (uint8 HWC images, float32 state) from a processed batch."""
+        import torch
+
         frame: dict[str, np.ndarray] = {}
         for key in IMAGE_KEYS:
             # Policy images are uint8/255 floats: *255 and rounding recovers the exact bytes.
@@ -177,8 +195,17 @@ def record_dataset(
     overwrite: bool = False,
     hard_reset: bool = True,
     progress: bool = True,
+    policy_path: str | Path | None = None,
+    expert_share: float = 0.0,
+    policy_overrides: dict[str, Any] | None = None,
+    keep_failed: bool | None = None,
 ) -> RecordSummary:
-    """Record successful scripted-expert episodes of LIBERO tasks into a local LeRobotDataset.
+    """Record scripted-expert episodes of LIBERO tasks into a local LeRobotDataset.
+
+    Without ``policy_path`` the expert drives and labels. With it, a trained policy drives and the
+    expert labels every state the policy visits (one round of DAgger, Ross et al. 2011): the dataset
+    then shows the expert's correction from exactly the states where the policy's own errors lead,
+    which noise injection only approximates.
 
     Args:
         suite: LIBERO suite, e.g. ``"libero_object"``.
@@ -205,6 +232,14 @@ def record_dataset(
             not a dataset is never deleted).
         hard_reset: LeRobot's ``hard_reset`` (rebuild the sim on every reset; slower, LeRobot's default).
         progress: Show a tqdm bar over episodes.
+        policy_path: A LeRobot ``pretrained_model`` folder (any policy type) that drives the episodes
+            while the expert labels them; ``None``: the expert drives.
+        expert_share: With a policy, the probability that a step executes the expert's command
+            instead of the policy's (DAgger's beta; drawn per step, seeded per episode). 0: the
+            policy drives every step.
+        policy_overrides: Policy config fields replaced at loading (e.g. ``{"n_action_steps": 1}``).
+        keep_failed: Also save the episodes that did not succeed. ``None`` (default): saved when a
+            policy drives (its failures are where the labels matter most), dropped when the expert does.
 
     Returns:
         A :class:`RecordSummary`. The dataset exists only when ``n_saved > 0``.
@@ -212,6 +247,7 @@ def record_dataset(
     Raises:
         FileExistsError: ``output_dir`` is non-empty and ``overwrite`` is false, or it is not a
             LeRobot dataset.
+        FileNotFoundError: ``policy_path`` is not a policy checkpoint.
         ValueError: Invalid arguments (an unknown suite or task id included), or a task the
             expert cannot solve.
 
@@ -239,6 +275,19 @@ def record_dataset(
         raise ValueError(f"max_steps must be >= 1 policy step, got {max_steps}.")
     if start_init_state < 0:
         raise ValueError(f"start_init_state must be >= 0, got {start_init_state}.")
+    if not np.isfinite(expert_share) or not 0 <= expert_share <= 1:
+        raise ValueError(f"expert_share must be a probability in [0, 1], got {expert_share!r}.")
+    if policy_path is None and (expert_share != 0 or policy_overrides):
+        raise ValueError(
+            "expert_share and policy_overrides apply only when a policy drives: pass policy_path."
+        )
+    if policy_path is not None and not (Path(policy_path).expanduser() / "config.json").is_file():
+        raise FileNotFoundError(
+            f"--policy {policy_path} is not a policy checkpoint (no config.json). Pass a pretrained_model "
+            "folder, e.g. outputs/train/RUN/checkpoints/last/pretrained_model."
+        )
+    if keep_failed is None:
+        keep_failed = policy_path is not None
     root = Path(output_dir).expanduser().resolve()
     _check_output_dir(root, overwrite)
     prepare_libero(assets_dir)
@@ -265,9 +314,16 @@ def record_dataset(
     )
     horizon = env_cfg.horizon_for(suite)
     view = _PolicyView(env_cfg)
+    actor = None
+    if policy_path is not None:
+        from lerobot_dsvla.envs.policy_actor import PolicyActor
+
+        actor = PolicyActor(policy_path, env_cfg, overrides=policy_overrides)
 
     dataset: LeRobotDataset | None = None
-    summary = RecordSummary(n_saved=0, n_failed=0, root=root, repo_id=repo_id, wall_time_s=0.0)
+    summary = RecordSummary(
+        n_saved=0, n_failed=0, root=root, repo_id=repo_id, wall_time_s=0.0, kept_failed=keep_failed
+    )
     # Recorded beside the target and moved there at the end, so the target stays as it was until
     # a dataset with at least one episode exists (LeRobotDataset.create makes the folder itself).
     staging = root.with_name(f".{root.name}.recording-{os.getpid()}")
@@ -290,22 +346,31 @@ def record_dataset(
                     init_state = start_init_state + k
                     base.init_state_id = init_state  # LiberoEnv uses init_states[id % n]
                     obs, _ = env.reset(seed=seed + episode_counter)
+                    share_rng = np.random.default_rng([seed, episode_counter])
                     episode_counter += 1
                     expert = ScriptedExpert.from_env(base)
+                    if actor is not None:
+                        actor.reset()
                     frames: list[dict[str, Any]] = []
                     success = False
                     for _ in range(horizon):
-                        action = expert.act(raw_observation(base))
-                        frame = view(obs, instruction)
-                        frame["action"] = action.astype(np.float32)
+                        action = expert.act(raw_observation(base)).astype(np.float32)
+                        processed = view.process(obs, instruction)
+                        frame = view.frame(processed)
+                        frame["action"] = action  # the label is always the expert's command
                         frames.append(frame)
+                        if actor is not None:
+                            # The policy is asked every step, so its action queue advances as in eval.
+                            policy_action = actor.act(processed)
+                            if share_rng.random() >= expert_share:
+                                action = policy_action
                         obs, _, terminated, truncated, info = env.step(action)
                         if info.get("is_success", False):
                             success = True
                             break
                         if terminated or truncated:
                             break
-                    if success:
+                    if success or keep_failed:
                         if dataset is None:
                             dataset = LeRobotDataset.create(
                                 repo_id=repo_id,
@@ -320,10 +385,15 @@ def record_dataset(
                         dataset.save_episode()
                         summary.n_saved += 1
                         summary.episode_lengths.append(len(frames))
-                    else:
+                    if not success:
                         summary.n_failed += 1
                         summary.failures.append((task_id, init_state % len(base._init_states)))
-                        logger.info("task %d init state %d: expert failed", task_id, init_state)
+                        logger.info(
+                            "task %d init state %d: %s failed",
+                            task_id,
+                            init_state,
+                            "policy" if actor else "expert",
+                        )
                     bar.update(1)
                     bar.set_postfix(saved=summary.n_saved, failed=summary.n_failed)
             finally:
@@ -379,7 +449,8 @@ def build_parser() -> argparse.ArgumentParser:
         prog="lerobot-dsvla-record",
         description=(
             "Record scripted-expert LIBERO episodes (fixed initial states) into a local LeRobotDataset "
-            "v3 with the public LIBERO datasets' features. Only successful episodes are saved."
+            "v3 with the public LIBERO datasets' features. Only successful episodes are saved, unless a "
+            "trained policy drives (--policy) while the expert labels."
         ),
     )
     parser.add_argument("--suite", required=True, help="LIBERO suite, e.g. libero_object, libero_spatial.")
@@ -441,7 +512,56 @@ def build_parser() -> argparse.ArgumentParser:
         help="Reuse the simulator between episodes (faster; LeRobot's default is a hard reset).",
     )
     parser.add_argument("--no-progress", action="store_true", help="Hide the progress bar.")
+    parser.add_argument(
+        "--policy",
+        default=None,
+        metavar="PRETRAINED_MODEL",
+        help="A LeRobot pretrained_model folder that drives the episodes while the expert labels every "
+        "state it visits (DAgger-style); its episodes are saved whether or not they succeed.",
+    )
+    parser.add_argument(
+        "--expert-share",
+        type=float,
+        default=0.0,
+        help="With --policy: probability that a step executes the expert's command instead (default 0).",
+    )
+    parser.add_argument(
+        "--policy-override",
+        action="append",
+        default=[],
+        metavar="FIELD=VALUE",
+        help="With --policy: a policy config field set at loading, e.g. n_action_steps=1 (repeatable).",
+    )
+    parser.add_argument(
+        "--successful-only",
+        action="store_true",
+        help="With --policy: save only the episodes that succeeded.",
+    )
     return parser
+
+
+def parse_field_values(items: Sequence[str], option: str) -> dict[str, Any]:
+    """``KEY=VALUE`` strings -> a dict, values read as JSON where they parse (``8``, ``true``).
+
+    Args:
+        items: The ``KEY=VALUE`` strings.
+        option: The option they came from, named in the error.
+
+    Raises:
+        ValueError: An item is not ``KEY=VALUE``.
+    """
+    import json
+
+    values: dict[str, Any] = {}
+    for item in items:
+        key, eq, value = item.partition("=")
+        if not eq or not key:
+            raise ValueError(f"{option}: {item!r} is not KEY=VALUE.")
+        try:
+            values[key] = json.loads(value)
+        except json.JSONDecodeError:
+            values[key] = value
+    return values
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -467,15 +587,26 @@ def main(argv: Sequence[str] | None = None) -> int:
             overwrite=args.overwrite,
             hard_reset=not args.soft_reset,
             progress=not args.no_progress,
+            policy_path=args.policy,
+            expert_share=args.expert_share,
+            policy_overrides=parse_field_values(args.policy_override, "--policy-override") or None,
+            keep_failed=False if args.successful_only else None,
         )
     except (FileExistsError, FileNotFoundError, ValueError) as err:
         print(f"lerobot-dsvla-record: error: {err}", file=sys.stderr)
         return 2
-    total = summary.n_saved + summary.n_failed
-    print(
-        f"Recorded {summary.n_saved}/{total} successful episodes in {summary.wall_time_s:.1f} s "
-        f"({summary.n_failed} failed, not saved) -> {summary.root}"
-    )
+    if summary.kept_failed:
+        print(
+            f"Recorded {summary.n_saved} episodes in {summary.wall_time_s:.1f} s "
+            f"({summary.n_saved - summary.n_failed} succeeded, {summary.n_failed} failed; all saved) "
+            f"-> {summary.root}"
+        )
+    else:
+        total = summary.n_saved + summary.n_failed
+        print(
+            f"Recorded {summary.n_saved}/{total} successful episodes in {summary.wall_time_s:.1f} s "
+            f"({summary.n_failed} failed, not saved) -> {summary.root}"
+        )
     if summary.failures:
         print("Failed (task_id, init_state): " + ", ".join(f"({t}, {s})" for t, s in summary.failures))
     if summary.n_saved == 0:

@@ -50,6 +50,7 @@ from lerobot_dsvla.tools.quickstart import (
     subprocess_env,
     tiny_train_arguments,
 )
+from lerobot_dsvla.tools.record import parse_field_values
 
 logger = logging.getLogger(__name__)
 
@@ -306,15 +307,8 @@ def parse_variant(text: str) -> tuple[str, dict[str, Any]]:
         raise ValueError(
             f"--variant expects NAME=KEY=VALUE[,KEY=VALUE...] (or NAME= for the preset), got {text!r}."
         )
-    overrides: dict[str, Any] = {}
-    for item in filter(None, (part.strip() for part in rest.split(","))):
-        key, eq, value = item.partition("=")
-        if not eq or not key:
-            raise ValueError(f"--variant {name}: {item!r} is not KEY=VALUE.")
-        try:
-            overrides[key] = json.loads(value)
-        except json.JSONDecodeError:
-            overrides[key] = value
+    items = [part.strip() for part in rest.split(",") if part.strip()]
+    overrides = parse_field_values(items, f"--variant {name}")
     return name, overrides
 
 
