@@ -656,3 +656,55 @@ def test_reserved_policy_name(tmp_path):
 def test_level_order_puts_variants_after_their_level():
     levels = ["d3", "d1_printed", "custom", "none", "d2", "d1"]
     assert sorted(levels, key=level_order) == ["none", "d1", "d1_printed", "d2", "d3", "custom"]
+
+
+def forced_close_episode(open_at: int | None, success: bool = False, level: str = "d2", key: int = 0) -> dict:
+    """A 100-step record under ``level`` whose policy commands close until ``open_at`` (None: never)."""
+    gripper = [1.0 if open_at is None or t < open_at else -1.0 for t in range(100)]
+    record = episode_record("libero_object", 0, key, [[0.0] * 7] * 100, 90 if success else None, [1.0] * 100,
+                            [None] * 100)  # fmt: skip
+    record |= {"level": level, "protocol": PERTURBATION_PRESETS[level].to_dict()}
+    record["policy_actions"] = [[0.0] * 6 + [g] for g in gripper]
+    return record
+
+
+def test_gripper_release_counts_the_policys_own_open_command():
+    from lerobot_dsvla.analysis.metrics import gripper_release, release_step
+
+    end = PERTURBATION_PRESETS["d2"].start + PERTURBATION_PRESETS["d2"].gripper_steps  # 10 + 18
+    assert end == 28
+    assert release_step(forced_close_episode(end + 5)) == 5
+    assert release_step(forced_close_episode(end)) == 0
+    assert release_step(forced_close_episode(None)) is None
+    assert release_step(forced_close_episode(end + 40)) is None  # beyond the 40-step look-ahead
+    assert release_step(forced_close_episode(end + 40), within=41) == 40
+    assert release_step(forced_close_episode(3, level="none")) is None  # nothing forced
+    episodes = [
+        forced_close_episode(end + 5),
+        forced_close_episode(None),
+        forced_close_episode(end, success=True),
+        forced_close_episode(end + 40),
+        forced_close_episode(3, level="none"),
+    ]
+    result = gripper_release(episodes)
+    assert (result.n_episodes, result.n_released, result.n_successful) == (4, 2, 1)
+    assert result.median_steps == pytest.approx(2.5)
+
+
+def test_report_writes_the_gripper_release_table(tmp_path):
+    end = 28
+    opens = [end + 2, None, None, end + 4, None]
+    episodes = [forced_close_episode(o, key=1000 + i) for i, o in enumerate(opens)]
+    for level, eps in (("d2", episodes), ("none", None)):
+        meta = cell_json("dsvla", level, "libero_object", [0])
+        write_cell(tmp_path / "bench" / "dsvla" / level / "libero_object", meta,
+                   eval_info_json("libero_object", {0: [False] * 5}), eps)  # fmt: skip
+    out = tmp_path / "report"
+    assert report.main([str(tmp_path / "bench"), "--output-dir", str(out)]) == 0
+    rows = _csv(out / "gripper_release.csv")
+    assert [(r["policy"], r["level"], r["n_episodes"], r["n_released"]) for r in rows] == [
+        ("dsvla", "d2", "5", "2")
+    ]
+    assert float(rows[0]["median_steps_to_release"]) == pytest.approx(3.0)
+    assert "| dsvla | d2 | 5 | 2 (40 %) | 3.0 | 0 |" in (out / "gripper_release.md").read_text()
+    assert "## Gripper release after a forced close" in (out / "report.md").read_text()

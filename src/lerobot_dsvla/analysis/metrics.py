@@ -170,6 +170,72 @@ def trajectory_stats(episodes: Iterable[Mapping[str, Any]]) -> TrajectoryStats:
     )
 
 
+@dataclass(frozen=True)
+class GripperRelease:
+    """Whether policies let go of the gripper once a forced close (or flip) has ended.
+
+    Attributes:
+        n_episodes: Episodes whose protocol forces the gripper (``gripper_mode`` "close" or "flip").
+        n_released: Of those, episodes where the policy's own command opens the gripper within
+            ``within`` steps after the forced steps end.
+        n_successful: Of those, successful episodes.
+        median_steps: Median steps from the end of the forced steps to that first open command, over
+            the released episodes (None if none).
+        within: The look-ahead, policy steps.
+    """
+
+    n_episodes: int
+    n_released: int
+    n_successful: int
+    median_steps: float | None
+    within: int
+
+
+FORCED_GRIPPER_MODES: tuple[str, ...] = ("close", "flip")
+"""Gripper rules after which a policy has to open the gripper itself to grasp again."""
+
+
+def release_step(episode: Mapping[str, Any], within: int = 40) -> int | None:
+    """Steps after the forced gripper steps end until the policy's own gripper command is open (< 0).
+
+    Args:
+        episode: An episode record with ``protocol`` and ``policy_actions`` (docs/records.md).
+        within: How many steps after the forced ones to look.
+
+    Returns:
+        The offset (0 = the first step after the forced ones), or None when the policy keeps the
+        gripper closed for all ``within`` steps, or the episode has no forced gripper steps.
+    """
+    protocol = episode.get("protocol") or {}
+    if protocol.get("gripper_mode") not in FORCED_GRIPPER_MODES or not protocol.get("gripper_steps"):
+        return None
+    end = int(protocol["start"]) + int(protocol["gripper_steps"])
+    actions = episode.get("policy_actions") or []
+    for offset, action in enumerate(actions[end : end + within]):
+        if action is not None and float(action[6]) < 0:
+            return offset
+    return None
+
+
+def gripper_release(episodes: Iterable[Mapping[str, Any]], within: int = 40) -> GripperRelease:
+    """How often and how soon policies open the gripper after a forced close or flip (see
+    :func:`release_step`); episodes without forced gripper steps are left out."""
+    forced = [
+        e
+        for e in episodes
+        if (e.get("protocol") or {}).get("gripper_mode") in FORCED_GRIPPER_MODES
+        and (e.get("protocol") or {}).get("gripper_steps")
+    ]
+    steps = [s for s in (release_step(e, within) for e in forced) if s is not None]
+    return GripperRelease(
+        n_episodes=len(forced),
+        n_released=len(steps),
+        n_successful=sum(bool(e.get("success")) for e in forced),
+        median_steps=float(np.median(steps)) if steps else None,
+        within=within,
+    )
+
+
 # -- paired comparisons ---------------------------------------------------------------------------
 
 

@@ -8,7 +8,8 @@ Usage::
 Writes into ``--output-dir``: ``success.{md,csv}`` (Tables 1-2, with 95% intervals),
 ``robustness.{md,csv}`` (retention and degradation vs clean), ``comparisons.{md,csv}`` (paired
 differences, McNemar tests, detectable differences), ``protocol.{md,csv}`` (the perturbation each
-level actually ran), ``trajectories.{md,csv}`` (Table 4), ``summary.json``, the PNG figures and
+level actually ran), ``trajectories.{md,csv}`` (Table 4), ``gripper_release.{md,csv}`` (whether policies open the gripper
+again after a forced close), ``summary.json``, the PNG figures and
 ``report.md``, an index of all of them. Before writing, the report removes the files it owns
 (:data:`REPORT_FILES`, and :data:`REPORT_FILE_PATTERNS` where a ``report.md`` shows the folder is a
 report) and nothing else. Metric conventions are in :mod:`lerobot_dsvla.analysis.metrics`.
@@ -30,9 +31,11 @@ from lerobot_dsvla.analysis import plots
 from lerobot_dsvla.analysis.dynamics import load_dynamics, plot_dynamics
 from lerobot_dsvla.analysis.metrics import (
     Comparison,
+    GripperRelease,
     TrajectoryStats,
     average_interval,
     comparisons,
+    gripper_release,
     macro_average,
     robustness,
     success_interval,
@@ -60,7 +63,7 @@ REPORT_FILES: tuple[str, ...] = (
     "summary.json",
     *(
         f"{t}.{ext}"
-        for t in ("success", "robustness", "comparisons", "protocol", "trajectories")
+        for t in ("success", "robustness", "comparisons", "protocol", "trajectories", "gripper_release")
         for ext in ("md", "csv")
     ),
     "success_vs_difficulty.png",
@@ -409,6 +412,48 @@ def trajectory_table(cells: Sequence[Cell]) -> dict[tuple[str, str], TrajectoryS
     return {k: trajectory_stats(v) for k, v in pooled.items()}
 
 
+def gripper_release_table(cells: Sequence[Cell]) -> dict[tuple[str, str], GripperRelease]:
+    """Gripper release after a forced close or flip per (policy, level), all suites pooled; levels
+    whose protocol forces no gripper steps are left out."""
+    pooled: dict[tuple[str, str], list[dict[str, Any]]] = {}
+    for c in cells:
+        pooled.setdefault((c.policy, c.level), []).extend(c.episodes)
+    table = {k: gripper_release(v) for k, v in pooled.items()}
+    return {k: r for k, r in table.items() if r.n_episodes}
+
+
+def write_gripper_release(table: Mapping[tuple[str, str], GripperRelease], out: Path) -> str:
+    """``gripper_release.csv`` / ``.md``: per (policy, level), how often the policy opens the gripper
+    after the forced steps, how soon, and how often the episode still succeeds."""
+    keys = sorted(table, key=lambda k: (k[0], level_order(k[1])))
+    rows = [
+        [p, lv, r.n_episodes, r.n_released, r.median_steps, r.n_successful, r.within]
+        for (p, lv), r in ((k, table[k]) for k in keys)
+    ]
+    _write_csv(
+        out / "gripper_release.csv",
+        ["policy", "level", "n_episodes", "n_released", "median_steps_to_release", "n_successful", "within"],
+        rows,
+    )
+    md = _md_table(
+        ["Policy", "Level", "n", "Released", "Median steps to release", "Successful"],
+        [
+            [p, lv, str(n), f"{k} ({100.0 * k / n:.0f} %)", _fmt(m, 1), str(ok)]
+            for p, lv, n, k, m, ok, _ in rows
+        ],
+    )
+    within = next(iter(table.values())).within if table else 40
+    note = (
+        "Episodes whose protocol forces the gripper closed (or flips it). Released = the policy's own "
+        f"gripper command is open within {within} steps after the forced steps end; a policy that never "
+        "releases cannot grasp again. Steps are counted from the first step after the forced ones.\n\n"
+    )
+    if not rows:
+        md = "No level here forces the gripper.\n"
+    (out / "gripper_release.md").write_text("# Gripper release\n\n" + note + md, encoding="utf-8")
+    return note + md
+
+
 def write_trajectories(stats: Mapping[tuple[str, str], TrajectoryStats], out: Path) -> str:
     """``trajectories.csv`` / ``.md``: Hor., Hz, Inf. ms, Loop ms, |A|, |J|, n successful episodes."""
     keys = sorted(stats, key=lambda k: (k[0], level_order(k[1])))
@@ -606,6 +651,7 @@ def build_report(
     protocol_md = write_protocols(protocol_table, out)
     traj = trajectory_table(cells)
     traj_md = write_trajectories(traj, out)
+    release_md = write_gripper_release(gripper_release_table(cells), out)
     (out / "summary.json").write_text(
         json.dumps(summary(cells, comparison_rows), indent=2) + "\n", encoding="utf-8"
     )
@@ -701,6 +747,8 @@ def build_report(
         sample_size_note(comparison_rows),
         "## Successful trajectories\n",
         traj_md,
+        "## Gripper release after a forced close\n",
+        release_md,
     ]
     if ablation_md:
         parts += ["## Inhibitory-gating ablation\n", ablation_md]
