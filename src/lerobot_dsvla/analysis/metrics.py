@@ -195,6 +195,12 @@ FORCED_GRIPPER_MODES: tuple[str, ...] = ("close", "flip")
 """Gripper rules after which a policy has to open the gripper itself to grasp again."""
 
 
+def forces_gripper(episode: Mapping[str, Any]) -> bool:
+    """Whether the episode's protocol forces the gripper (a close or flip rule lasting some steps)."""
+    protocol = episode.get("protocol") or {}
+    return protocol.get("gripper_mode") in FORCED_GRIPPER_MODES and bool(protocol.get("gripper_steps"))
+
+
 def release_step(episode: Mapping[str, Any], within: int = 40) -> int | None:
     """Steps after the forced gripper steps end until the policy's own gripper command is open (< 0).
 
@@ -206,9 +212,9 @@ def release_step(episode: Mapping[str, Any], within: int = 40) -> int | None:
         The offset (0 = the first step after the forced ones), or None when the policy keeps the
         gripper closed for all ``within`` steps, or the episode has no forced gripper steps.
     """
-    protocol = episode.get("protocol") or {}
-    if protocol.get("gripper_mode") not in FORCED_GRIPPER_MODES or not protocol.get("gripper_steps"):
+    if not forces_gripper(episode):
         return None
+    protocol = episode["protocol"]
     end = int(protocol["start"]) + int(protocol["gripper_steps"])
     actions = episode.get("policy_actions") or []
     for offset, action in enumerate(actions[end : end + within]):
@@ -220,12 +226,7 @@ def release_step(episode: Mapping[str, Any], within: int = 40) -> int | None:
 def gripper_release(episodes: Iterable[Mapping[str, Any]], within: int = 40) -> GripperRelease:
     """How often and how soon policies open the gripper after a forced close or flip (see
     :func:`release_step`); episodes without forced gripper steps are left out."""
-    forced = [
-        e
-        for e in episodes
-        if (e.get("protocol") or {}).get("gripper_mode") in FORCED_GRIPPER_MODES
-        and (e.get("protocol") or {}).get("gripper_steps")
-    ]
+    forced = [e for e in episodes if forces_gripper(e)]
     steps = [s for s in (release_step(e, within) for e in forced) if s is not None]
     return GripperRelease(
         n_episodes=len(forced),

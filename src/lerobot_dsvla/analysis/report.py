@@ -8,8 +8,8 @@ Usage::
 Writes into ``--output-dir``: ``success.{md,csv}`` (Tables 1-2, with 95% intervals),
 ``robustness.{md,csv}`` (retention and degradation vs clean), ``comparisons.{md,csv}`` (paired
 differences, McNemar tests, detectable differences), ``protocol.{md,csv}`` (the perturbation each
-level actually ran), ``trajectories.{md,csv}`` (Table 4), ``gripper_release.{md,csv}`` (whether policies open the gripper
-again after a forced close), ``summary.json``, the PNG figures and
+level actually ran), ``trajectories.{md,csv}`` (Table 4), ``gripper_release.{md,csv}`` (whether
+policies open the gripper again after a forced close), ``summary.json``, the PNG figures and
 ``report.md``, an index of all of them. Before writing, the report removes the files it owns
 (:data:`REPORT_FILES`, and :data:`REPORT_FILE_PATTERNS` where a ``report.md`` shows the folder is a
 report) and nothing else. Metric conventions are in :mod:`lerobot_dsvla.analysis.metrics`.
@@ -404,21 +404,23 @@ def sample_size_note(rows: Sequence[Comparison]) -> str:
     )
 
 
-def trajectory_table(cells: Sequence[Cell]) -> dict[tuple[str, str], TrajectoryStats]:
-    """Table-4 statistics per (policy, level), successful episodes of all suites pooled."""
+def episodes_by_policy_level(cells: Sequence[Cell]) -> dict[tuple[str, str], list[dict[str, Any]]]:
+    """Episode records per (policy, level), all suites pooled."""
     pooled: dict[tuple[str, str], list[dict[str, Any]]] = {}
     for c in cells:
         pooled.setdefault((c.policy, c.level), []).extend(c.episodes)
-    return {k: trajectory_stats(v) for k, v in pooled.items()}
+    return pooled
+
+
+def trajectory_table(cells: Sequence[Cell]) -> dict[tuple[str, str], TrajectoryStats]:
+    """Table-4 statistics per (policy, level), successful episodes of all suites pooled."""
+    return {k: trajectory_stats(v) for k, v in episodes_by_policy_level(cells).items()}
 
 
 def gripper_release_table(cells: Sequence[Cell]) -> dict[tuple[str, str], GripperRelease]:
     """Gripper release after a forced close or flip per (policy, level), all suites pooled; levels
     whose protocol forces no gripper steps are left out."""
-    pooled: dict[tuple[str, str], list[dict[str, Any]]] = {}
-    for c in cells:
-        pooled.setdefault((c.policy, c.level), []).extend(c.episodes)
-    table = {k: gripper_release(v) for k, v in pooled.items()}
+    table = {k: gripper_release(v) for k, v in episodes_by_policy_level(cells).items()}
     return {k: r for k, r in table.items() if r.n_episodes}
 
 

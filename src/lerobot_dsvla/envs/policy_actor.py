@@ -16,6 +16,21 @@ from typing import Any
 import numpy as np
 
 
+def require_checkpoint(pretrained_path: str | Path) -> Path:
+    """The checkpoint folder as a path, once it is known to hold a policy ``config.json``.
+
+    Raises:
+        FileNotFoundError: ``pretrained_path`` has no ``config.json``.
+    """
+    path = Path(pretrained_path).expanduser()
+    if not (path / "config.json").is_file():
+        raise FileNotFoundError(
+            f"{path} is not a policy checkpoint (no config.json). Pass a pretrained_model folder, e.g. "
+            "outputs/train/RUN/checkpoints/last/pretrained_model."
+        )
+    return path
+
+
 class PolicyActor:
     """Load a ``pretrained_model`` folder (any LeRobot policy type) and act on processed observations.
 
@@ -44,12 +59,7 @@ class PolicyActor:
         from lerobot.envs.factory import make_env_pre_post_processors
         from lerobot.policies.factory import make_policy, make_pre_post_processors
 
-        path = Path(pretrained_path).expanduser()
-        if not (path / "config.json").is_file():
-            raise FileNotFoundError(
-                f"{path} is not a policy checkpoint (no config.json). Pass a pretrained_model folder, e.g. "
-                "outputs/train/RUN/checkpoints/last/pretrained_model."
-            )
+        path = require_checkpoint(pretrained_path)
         config = PreTrainedConfig.from_pretrained(str(path))
         for key, value in (overrides or {}).items():
             if not hasattr(config, key):

@@ -114,9 +114,6 @@ class _PolicyView:
     def __init__(self, env_cfg: Any) -> None:
         self._preprocessor, _ = env_cfg.get_env_processors()
 
-    def __call__(self, obs: dict[str, Any], task: str) -> dict[str, np.ndarray]:
-        return self.frame(self.process(obs, task))
-
     def process(self, obs: dict[str, Any], task: str) -> dict[str, Any]:
         """The one-env batch ``lerobot-eval`` hands the policy's preprocessor."""
         from lerobot.envs.utils import preprocess_observation
@@ -281,11 +278,10 @@ def record_dataset(
         raise ValueError(
             "expert_share and policy_overrides apply only when a policy drives: pass policy_path."
         )
-    if policy_path is not None and not (Path(policy_path).expanduser() / "config.json").is_file():
-        raise FileNotFoundError(
-            f"--policy {policy_path} is not a policy checkpoint (no config.json). Pass a pretrained_model "
-            "folder, e.g. outputs/train/RUN/checkpoints/last/pretrained_model."
-        )
+    if policy_path is not None:
+        from lerobot_dsvla.envs.policy_actor import require_checkpoint
+
+        require_checkpoint(policy_path)  # before anything is loaded, recorded or replaced
     if keep_failed is None:
         keep_failed = policy_path is not None
     root = Path(output_dir).expanduser().resolve()
