@@ -708,3 +708,67 @@ def test_report_writes_the_gripper_release_table(tmp_path):
     assert float(rows[0]["median_steps_to_release"]) == pytest.approx(3.0)
     assert "| dsvla | d2 | 5 | 2 (40 %) | 3.0 | 0 |" in (out / "gripper_release.md").read_text()
     assert "## Gripper release after a forced close" in (out / "report.md").read_text()
+
+
+def grasp_episode(
+    close_from: int | None, level: str = "none", lift_by: float = 0.0, height: float = 0.2, n: int = 60
+) -> dict:
+    """A record whose policy commands close from ``close_from`` on (None: never), the end effector at
+    ``height`` until then and rising by ``lift_by`` over the steps after it."""
+    record = episode_record("libero_object", 0, 0, [[0.0] * 7] * n, None, [1.0] * n, [None] * n)
+    record |= {"level": level, "protocol": PERTURBATION_PRESETS[level].to_dict()}
+    closed = [close_from is not None and t >= close_from for t in range(n)]
+    record["policy_actions"] = [[0.0] * 6 + [1.0 if c else -1.0] for c in closed]
+    start = n if close_from is None else close_from
+    record["eef_pos"] = [
+        [0.0, 0.0, height + lift_by * max(0, t - start) / max(1, n - 1 - start)] for t in range(n)
+    ]
+    return record
+
+
+def test_grasp_step_is_the_first_held_close_after_the_window():
+    from lerobot_dsvla.analysis.metrics import grasp_step
+
+    assert grasp_step(grasp_episode(30)) == 30
+    assert grasp_step(grasp_episode(None)) is None
+    assert grasp_step(grasp_episode(55)) is None  # only 5 closed steps before the end
+    assert grasp_step(grasp_episode(50)) == 50  # exactly `hold` steps
+    # A close that starts inside d2's window (10-35) counts only from the window's end on.
+    assert PERTURBATION_PRESETS["d2"].end == 35
+    assert grasp_step(grasp_episode(12, level="d2")) == 35
+    # A short close (a flip-like blip) is no attempt; the next held close is.
+    blip = grasp_episode(40)
+    blip["policy_actions"][20:25] = [[0.0] * 6 + [1.0]] * 5
+    assert grasp_step(blip) == 40
+    assert grasp_step(blip, hold=5) == 20
+
+
+def test_grasp_attempts_counts_heights_and_lifts():
+    from lerobot_dsvla.analysis.metrics import grasp_attempts
+
+    episodes = [
+        grasp_episode(30, lift_by=0.1),
+        grasp_episode(20, lift_by=0.02, height=0.05),
+        grasp_episode(None),
+    ]
+    result = grasp_attempts(episodes)
+    assert (result.n_episodes, result.n_attempts, result.n_lifted) == (3, 2, 1)
+    assert result.median_step == pytest.approx(25.0)
+    assert result.median_height == pytest.approx((0.2 + 0.05) / 2)
+    assert grasp_attempts([]).median_height is None
+
+
+def test_report_writes_the_grasp_table(tmp_path):
+    episodes = [grasp_episode(30, lift_by=0.1), grasp_episode(None)]
+    meta = cell_json("dsvla", "none", "libero_object", [0])
+    write_cell(tmp_path / "bench" / "dsvla" / "none" / "libero_object", meta,
+               eval_info_json("libero_object", {0: [False] * 2}), episodes)  # fmt: skip
+    out = tmp_path / "report"
+    assert report.main([str(tmp_path / "bench"), "--output-dir", str(out)]) == 0
+    rows = _csv(out / "grasps.csv")
+    assert [(r["policy"], r["level"], r["n_episodes"], r["n_attempts"], r["n_lifted"]) for r in rows] == [
+        ("dsvla", "none", "2", "1", "1")
+    ]
+    assert float(rows[0]["median_height_m"]) == pytest.approx(0.2)
+    assert "| dsvla | none | 2 | 1 | 30 | 0.200 | 1 |" in (out / "grasps.md").read_text()
+    assert "## Grasp attempts" in (out / "report.md").read_text()

@@ -237,6 +237,79 @@ def gripper_release(episodes: Iterable[Mapping[str, Any]], within: int = 40) -> 
     )
 
 
+@dataclass(frozen=True)
+class GraspAttempts:
+    """Where and when policies first try to grasp after the perturbation window.
+
+    A grasp attempt is the first step, at or after the end of the episode's perturbation window (step
+    0 for a clean episode), from which the policy's own gripper command stays closed (> 0) for
+    ``hold`` steps in a row; the forced steps of a gripper rule lie inside the window and never count.
+
+    Attributes:
+        n_episodes: Episodes considered.
+        n_attempts: Of those, episodes with a grasp attempt.
+        n_lifted: Of the attempts, episodes whose end effector later rises at least ``lift`` metres
+            above its height at the attempt (the arm carries, whether or not it holds the object).
+        median_step: Median policy step of the attempt (None without attempts).
+        median_height: Median end-effector height (world z, metres) at the attempt (None without any).
+        hold: Closed steps in a row that make an attempt.
+        lift: Rise that counts as lifting, metres.
+    """
+
+    n_episodes: int
+    n_attempts: int
+    n_lifted: int
+    median_step: float | None
+    median_height: float | None
+    hold: int
+    lift: float
+
+
+def grasp_step(episode: Mapping[str, Any], hold: int = 10) -> int | None:
+    """Policy step of the episode's grasp attempt (see :class:`GraspAttempts`), or None.
+
+    Args:
+        episode: An episode record with ``policy_actions`` and, if perturbed, ``protocol``.
+        hold: Closed steps in a row that make an attempt.
+    """
+    protocol = episode.get("protocol") or {}
+    length = int(protocol.get("length") or 0)
+    first = int(protocol["start"]) + length if length else 0
+    closed = [a is not None and float(a[6]) > 0 for a in episode.get("policy_actions") or []]
+    run = 0
+    for step in range(first, len(closed)):
+        run = run + 1 if closed[step] else 0
+        if run == hold:
+            return step - hold + 1
+    return None
+
+
+def grasp_attempts(
+    episodes: Iterable[Mapping[str, Any]], hold: int = 10, lift: float = 0.05
+) -> GraspAttempts:
+    """Grasp attempts of ``episodes``: how many, when, at what height, and how many lift after it."""
+    episodes = list(episodes)
+    steps, heights, lifted = [], [], 0
+    for episode in episodes:
+        step = grasp_step(episode, hold)
+        if step is None:
+            continue
+        steps.append(step)
+        z = [p[2] for p in (episode.get("eef_pos") or [])[step:] if p is not None]
+        if z:
+            heights.append(float(z[0]))
+            lifted += max(z) - z[0] >= lift
+    return GraspAttempts(
+        n_episodes=len(episodes),
+        n_attempts=len(steps),
+        n_lifted=lifted,
+        median_step=float(np.median(steps)) if steps else None,
+        median_height=float(np.median(heights)) if heights else None,
+        hold=hold,
+        lift=lift,
+    )
+
+
 # -- paired comparisons ---------------------------------------------------------------------------
 
 

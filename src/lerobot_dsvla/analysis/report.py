@@ -9,7 +9,8 @@ Writes into ``--output-dir``: ``success.{md,csv}`` (Tables 1-2, with 95% interva
 ``robustness.{md,csv}`` (retention and degradation vs clean), ``comparisons.{md,csv}`` (paired
 differences, McNemar tests, detectable differences), ``protocol.{md,csv}`` (the perturbation each
 level actually ran), ``trajectories.{md,csv}`` (Table 4), ``gripper_release.{md,csv}`` (whether
-policies open the gripper again after a forced close), ``summary.json``, the PNG figures and
+policies open the gripper again after a forced close), ``grasps.{md,csv}`` (where and when
+policies first close the gripper after the perturbation window), ``summary.json``, the PNG figures and
 ``report.md``, an index of all of them. Before writing, the report removes the files it owns
 (:data:`REPORT_FILES`, and :data:`REPORT_FILE_PATTERNS` where a ``report.md`` shows the folder is a
 report) and nothing else. Metric conventions are in :mod:`lerobot_dsvla.analysis.metrics`.
@@ -31,10 +32,12 @@ from lerobot_dsvla.analysis import plots
 from lerobot_dsvla.analysis.dynamics import load_dynamics, plot_dynamics
 from lerobot_dsvla.analysis.metrics import (
     Comparison,
+    GraspAttempts,
     GripperRelease,
     TrajectoryStats,
     average_interval,
     comparisons,
+    grasp_attempts,
     gripper_release,
     macro_average,
     robustness,
@@ -63,7 +66,15 @@ REPORT_FILES: tuple[str, ...] = (
     "summary.json",
     *(
         f"{t}.{ext}"
-        for t in ("success", "robustness", "comparisons", "protocol", "trajectories", "gripper_release")
+        for t in (
+            "success",
+            "robustness",
+            "comparisons",
+            "protocol",
+            "trajectories",
+            "gripper_release",
+            "grasps",
+        )
         for ext in ("md", "csv")
     ),
     "success_vs_difficulty.png",
@@ -456,6 +467,47 @@ def write_gripper_release(table: Mapping[tuple[str, str], GripperRelease], out: 
     return note + md
 
 
+def grasp_table(cells: Sequence[Cell]) -> dict[tuple[str, str], GraspAttempts]:
+    """Grasp attempts after the perturbation window per (policy, level), all suites pooled."""
+    return {k: grasp_attempts(v) for k, v in episodes_by_policy_level(cells).items()}
+
+
+def write_grasps(table: Mapping[tuple[str, str], GraspAttempts], out: Path) -> str:
+    """``grasps.csv`` / ``.md``: per (policy, level), how many episodes try a grasp after the
+    perturbation window, when, at what end-effector height, and how many lift after it."""
+    keys = sorted(table, key=lambda k: (k[0], level_order(k[1])))
+    rows = [
+        [p, lv, g.n_episodes, g.n_attempts, g.median_step, g.median_height, g.n_lifted, g.hold, g.lift]
+        for (p, lv), g in ((k, table[k]) for k in keys)
+    ]
+    _write_csv(
+        out / "grasps.csv",
+        ["policy", "level", "n_episodes", "n_attempts", "median_step", "median_height_m", "n_lifted", "hold",
+         "lift_m"],
+        rows,
+    )  # fmt: skip
+    md = _md_table(
+        ["Policy", "Level", "n", "Grasp attempts", "Median step", "Median eef height (m)", "Lifted after"],
+        [
+            [p, lv, str(n), str(k), _fmt(step, 0), _fmt(z, 3), str(up)]
+            for p, lv, n, k, step, z, up, _, _ in rows
+        ],
+    )
+    first = next(iter(table.values()), None)
+    hold, lift = (first.hold, first.lift) if first else (10, 0.05)
+    note = (
+        "Episodes with recorded actions. A grasp attempt is the first step, from the end of the "
+        f"perturbation window on (step 0 when clean), after which the policy's own gripper command stays "
+        f"closed for {hold} steps; its end-effector height (world z) shows whether the fingers closed "
+        f"at the object or above it. Lifted after = the end effector then rose at least {100 * lift:.0f} "
+        "cm, carrying or not.\n\n"
+    )
+    if not rows:
+        md = "No episode records.\n"
+    (out / "grasps.md").write_text("# Grasp attempts\n\n" + note + md, encoding="utf-8")
+    return note + md
+
+
 def write_trajectories(stats: Mapping[tuple[str, str], TrajectoryStats], out: Path) -> str:
     """``trajectories.csv`` / ``.md``: Hor., Hz, Inf. ms, Loop ms, |A|, |J|, n successful episodes."""
     keys = sorted(stats, key=lambda k: (k[0], level_order(k[1])))
@@ -654,6 +706,7 @@ def build_report(
     traj = trajectory_table(cells)
     traj_md = write_trajectories(traj, out)
     release_md = write_gripper_release(gripper_release_table(cells), out)
+    grasps_md = write_grasps(grasp_table(cells), out)
     (out / "summary.json").write_text(
         json.dumps(summary(cells, comparison_rows), indent=2) + "\n", encoding="utf-8"
     )
@@ -751,6 +804,8 @@ def build_report(
         traj_md,
         "## Gripper release after a forced close\n",
         release_md,
+        "## Grasp attempts\n",
+        grasps_md,
     ]
     if ablation_md:
         parts += ["## Inhibitory-gating ablation\n", ablation_md]
