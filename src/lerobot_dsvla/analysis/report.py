@@ -435,36 +435,75 @@ def gripper_release_table(cells: Sequence[Cell]) -> dict[tuple[str, str], Grippe
     return {k: r for k, r in table.items() if r.n_episodes}
 
 
+def _by_policy_level(table: Mapping[tuple[str, str], Any]) -> list[tuple[str, str, Any]]:
+    """``(policy, level, value)`` of a per-(policy, level) table, by policy, then level order."""
+    keys = sorted(table, key=lambda k: (k[0], level_order(k[1])))
+    return [(p, lv, table[(p, lv)]) for p, lv in keys]
+
+
+def _write_table_files(
+    out: Path,
+    stem: str,
+    title: str,
+    csv_table: tuple[Sequence[str], Sequence[Sequence[Any]]],
+    md_table: tuple[Sequence[str], Sequence[Sequence[str]]],
+    note: str,
+    empty: str | None = None,
+) -> str:
+    """Write ``<stem>.csv`` and ``<stem>.md`` (``title``, ``note``, then the Markdown table, or
+    ``empty`` when there are no rows and it is given); returns the Markdown after the title."""
+    _write_csv(out / f"{stem}.csv", *csv_table)
+    md = empty if empty is not None and not md_table[1] else _md_table(*md_table)
+    (out / f"{stem}.md").write_text(f"# {title}\n\n" + note + md, encoding="utf-8")
+    return note + md
+
+
 def write_gripper_release(table: Mapping[tuple[str, str], GripperRelease], out: Path) -> str:
     """``gripper_release.csv`` / ``.md``: per (policy, level), how often the policy opens the gripper
     after the forced steps, how soon, and how often the episode still succeeds."""
-    keys = sorted(table, key=lambda k: (k[0], level_order(k[1])))
-    rows = [
-        [p, lv, r.n_episodes, r.n_released, r.median_steps, r.n_successful, r.within]
-        for (p, lv), r in ((k, table[k]) for k in keys)
-    ]
-    _write_csv(
-        out / "gripper_release.csv",
-        ["policy", "level", "n_episodes", "n_released", "median_steps_to_release", "n_successful", "within"],
-        rows,
-    )
-    md = _md_table(
-        ["Policy", "Level", "n", "Released", "Median steps to release", "Successful"],
-        [
-            [p, lv, str(n), f"{k} ({100.0 * k / n:.0f} %)", _fmt(m, 1), str(ok)]
-            for p, lv, n, k, m, ok, _ in rows
-        ],
-    )
-    within = next(iter(table.values())).within if table else 40
+    rows = _by_policy_level(table)
+    within = rows[0][2].within if rows else 40
     note = (
         "Episodes whose protocol forces the gripper closed (or flips it). Released = the policy's own "
         f"gripper command is open within {within} steps after the forced steps end; a policy that never "
         "releases cannot grasp again. Steps are counted from the first step after the forced ones.\n\n"
     )
-    if not rows:
-        md = "No level here forces the gripper.\n"
-    (out / "gripper_release.md").write_text("# Gripper release\n\n" + note + md, encoding="utf-8")
-    return note + md
+    return _write_table_files(
+        out,
+        "gripper_release",
+        "Gripper release",
+        (
+            [
+                "policy",
+                "level",
+                "n_episodes",
+                "n_released",
+                "median_steps_to_release",
+                "n_successful",
+                "within",
+            ],
+            [
+                [p, lv, r.n_episodes, r.n_released, r.median_steps, r.n_successful, r.within]
+                for p, lv, r in rows
+            ],
+        ),
+        (
+            ["Policy", "Level", "n", "Released", "Median steps to release", "Successful"],
+            [
+                [
+                    p,
+                    lv,
+                    str(r.n_episodes),
+                    f"{r.n_released} ({100.0 * r.n_released / r.n_episodes:.0f} %)",
+                    _fmt(r.median_steps, 1),
+                    str(r.n_successful),
+                ]
+                for p, lv, r in rows
+            ],  # fmt: skip
+        ),
+        note,
+        empty="No level here forces the gripper.\n",
+    )
 
 
 def grasp_table(cells: Sequence[Cell]) -> dict[tuple[str, str], GraspAttempts]:
@@ -475,26 +514,8 @@ def grasp_table(cells: Sequence[Cell]) -> dict[tuple[str, str], GraspAttempts]:
 def write_grasps(table: Mapping[tuple[str, str], GraspAttempts], out: Path) -> str:
     """``grasps.csv`` / ``.md``: per (policy, level), how many episodes try a grasp after the
     perturbation window, when, at what end-effector height, and how many lift after it."""
-    keys = sorted(table, key=lambda k: (k[0], level_order(k[1])))
-    rows = [
-        [p, lv, g.n_episodes, g.n_attempts, g.median_step, g.median_height, g.n_lifted, g.hold, g.lift]
-        for (p, lv), g in ((k, table[k]) for k in keys)
-    ]
-    _write_csv(
-        out / "grasps.csv",
-        ["policy", "level", "n_episodes", "n_attempts", "median_step", "median_height_m", "n_lifted", "hold",
-         "lift_m"],
-        rows,
-    )  # fmt: skip
-    md = _md_table(
-        ["Policy", "Level", "n", "Grasp attempts", "Median step", "Median eef height (m)", "Lifted after"],
-        [
-            [p, lv, str(n), str(k), _fmt(step, 0), _fmt(z, 3), str(up)]
-            for p, lv, n, k, step, z, up, _, _ in rows
-        ],
-    )
-    first = next(iter(table.values()), None)
-    hold, lift = (first.hold, first.lift) if first else (10, 0.05)
+    rows = _by_policy_level(table)
+    hold, lift = (rows[0][2].hold, rows[0][2].lift) if rows else (10, 0.05)
     note = (
         "Episodes with recorded actions. A grasp attempt is the first step, from the end of the "
         f"perturbation window on (step 0 when clean), after which the policy's own gripper command stays "
@@ -502,39 +523,55 @@ def write_grasps(table: Mapping[tuple[str, str], GraspAttempts], out: Path) -> s
         f"at the object or above it. Lifted after = the end effector then rose at least {100 * lift:.0f} "
         "cm, carrying or not.\n\n"
     )
-    if not rows:
-        md = "No episode records.\n"
-    (out / "grasps.md").write_text("# Grasp attempts\n\n" + note + md, encoding="utf-8")
-    return note + md
+    return _write_table_files(
+        out,
+        "grasps",
+        "Grasp attempts",
+        (
+            ["policy", "level", "n_episodes", "n_attempts", "median_step", "median_height_m", "n_lifted",
+             "hold", "lift_m"],
+            [[p, lv, g.n_episodes, g.n_attempts, g.median_step, g.median_height, g.n_lifted, g.hold, g.lift]
+             for p, lv, g in rows],
+        ),
+        (
+            ["Policy", "Level", "n", "Grasp attempts", "Median step", "Median eef height (m)", "Lifted after"],
+            [[p, lv, str(g.n_episodes), str(g.n_attempts), _fmt(g.median_step, 0), _fmt(g.median_height, 3),
+              str(g.n_lifted)] for p, lv, g in rows],
+        ),
+        note,
+        empty="No episode records.\n",
+    )  # fmt: skip
 
 
 def write_trajectories(stats: Mapping[tuple[str, str], TrajectoryStats], out: Path) -> str:
     """``trajectories.csv`` / ``.md``: Hor., Hz, Inf. ms, Loop ms, |A|, |J|, n successful episodes."""
-    keys = sorted(stats, key=lambda k: (k[0], level_order(k[1])))
     rows = [
         [p, lv, s.horizon, s.hz, s.inference_ms, s.loop_ms, s.abs_a, s.abs_j, s.n_successful]
-        for (p, lv), s in ((k, stats[k]) for k in keys)
+        for p, lv, s in _by_policy_level(stats)
     ]
-    _write_csv(
-        out / "trajectories.csv",
-        ["policy", "level", "horizon", "hz", "inference_ms", "loop_ms", "abs_a", "abs_j", "n_successful"],
-        rows,
-    )
-    md = _md_table(
-        ["Policy", "Level", "Hor.", "Hz", "Inf. (ms)", "Loop (ms)", "abs A", "abs J", "n"],
-        [
-            [p, lv, _fmt(h, 1), _fmt(hz, 2), _fmt(inf, 1), _fmt(loop, 1), _fmt(a, 3), _fmt(j, 3), str(n)]
-            for p, lv, h, hz, inf, loop, a, j, n in rows
-        ],
-    )
     note = (
         "Successful episodes only, all suites pooled. Hor. = policy steps to success; Hz = 1000 / mean "
         "loop ms, executed actions per second of control loop (the paper's Table 4 prints 6.56 Hz beside "
         "151.2 ms, which is not 1000 / 151.2 = 6.61); abs A / abs J = mean absolute first / second "
         "difference of the executed normalised actions.\n\n"
     )
-    (out / "trajectories.md").write_text("# Successful trajectories\n\n" + note + md, encoding="utf-8")
-    return note + md
+    return _write_table_files(
+        out,
+        "trajectories",
+        "Successful trajectories",
+        (
+            ["policy", "level", "horizon", "hz", "inference_ms", "loop_ms", "abs_a", "abs_j", "n_successful"],
+            rows,
+        ),
+        (
+            ["Policy", "Level", "Hor.", "Hz", "Inf. (ms)", "Loop (ms)", "abs A", "abs J", "n"],
+            [
+                [p, lv, _fmt(h, 1), _fmt(hz, 2), _fmt(inf, 1), _fmt(loop, 1), _fmt(a, 3), _fmt(j, 3), str(n)]
+                for p, lv, h, hz, inf, loop, a, j, n in rows
+            ],
+        ),
+        note,
+    )
 
 
 def summary(cells: Sequence[Cell], comparison_rows: Sequence[Comparison] | None = None) -> dict[str, Any]:
