@@ -35,7 +35,7 @@ from typing import Any
 import numpy as np
 
 from lerobot_dsvla.analysis import stats
-from lerobot_dsvla.analysis.records import Cell, level_order, suite_order
+from lerobot_dsvla.analysis.records import Cell, level_order, protocol_window, suite_order
 
 POLICY_PAIR_CHECKS: tuple[str, ...] = ("reset_seed", "init_state", "perturbation_seed", "protocol")
 """Episode identity two policies must share at one level: same reset, initial state and perturbation."""
@@ -272,9 +272,7 @@ def grasp_step(episode: Mapping[str, Any], hold: int = 10) -> int | None:
         episode: An episode record with ``policy_actions`` and, if perturbed, ``protocol``.
         hold: Closed steps in a row that make an attempt.
     """
-    protocol = episode.get("protocol") or {}
-    length = int(protocol.get("length") or 0)
-    first = int(protocol["start"]) + length if length else 0
+    first = protocol_window(episode.get("protocol"))[1]
     closed = [a is not None and float(a[6]) > 0 for a in episode.get("policy_actions") or []]
     run = 0
     for step in range(first, len(closed)):

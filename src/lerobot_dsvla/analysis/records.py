@@ -113,9 +113,14 @@ class Cell:
     @property
     def window(self) -> tuple[int, int]:
         """``(start, end)`` policy steps of the applied perturbation window; ``(0, 0)`` for none."""
-        p = self.protocol or {}
-        length = int(p.get("length") or 0)
-        return (int(p.get("start") or 0), int(p.get("start") or 0) + length) if length else (0, 0)
+        return protocol_window(self.protocol)
+
+
+def protocol_window(protocol: Mapping[str, Any] | None) -> tuple[int, int]:
+    """``(start, end)`` policy steps of a protocol dict's window; ``(0, 0)`` for none or an empty one."""
+    p = protocol or {}
+    length = int(p.get("length") or 0)
+    return (int(p.get("start") or 0), int(p.get("start") or 0) + length) if length else (0, 0)
 
 
 def read_json(path: Path) -> Any:

@@ -499,7 +499,7 @@ def write_gripper_release(table: Mapping[tuple[str, str], GripperRelease], out: 
                     str(r.n_successful),
                 ]
                 for p, lv, r in rows
-            ],  # fmt: skip
+            ],
         ),
         note,
         empty="No level here forces the gripper.\n",
