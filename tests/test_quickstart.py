@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import itertools
 import json
 
 import pytest
@@ -85,3 +86,76 @@ def test_noise_correlation_and_train_workers_reach_their_stages(tmp_path, monkey
     assert "--num_workers=1" in arguments and "--num_workers=0" not in arguments
     default = train_arguments(QuickstartConfig(output_dir=tmp_path), tmp_path, tmp_path, tmp_path / "t")
     assert "--num_workers=0" in default
+
+
+def test_demo_parts_split_the_demos_over_disjoint_initial_states():
+    from lerobot_dsvla.tools.quickstart import DemoPart, demo_parts
+
+    assert demo_parts(20, []) == [DemoPart("none", 0, 20)]
+    parts = demo_parts(20, ["d1", "d2"])
+    assert parts == [DemoPart("none", 0, 7), DemoPart("d1", 7, 7), DemoPart("d2", 14, 6)]
+    # Consecutive and disjoint: each part starts where the previous one ended.
+    assert all(a.first_state + a.count == b.first_state for a, b in itertools.pairwise(parts))
+    assert sum(p.count for p in parts) == 20
+
+
+@pytest.mark.parametrize(
+    ("demos", "levels", "message"),
+    [
+        (20, ["d4"], "distinct comma-separated levels from d1"),
+        (20, ["none"], "distinct comma-separated levels"),
+        (20, ["d1", "d1"], "distinct comma-separated levels"),
+        (2, ["d1", "d2"], "give at least 3"),
+    ],
+)
+def test_demo_parts_reject_bad_levels_and_too_few_demos(demos, levels, message):
+    from lerobot_dsvla.tools.quickstart import demo_parts
+
+    with pytest.raises(ValueError, match=message):
+        demo_parts(demos, levels)
+
+
+def test_demo_perturb_records_one_part_per_level_and_merges_them(tmp_path, monkeypatch, capsys):
+    """--demo-perturb reaches the recorder part by part (level, initial states, seeds), the parts are
+    merged into data/, and a bad level stops the run before any stage."""
+    import lerobot_dsvla.tools.record as record
+    import lerobot_dsvla.tools.tiny_backbone as tiny_backbone
+    from lerobot_dsvla.tools.record import RecordSummary
+
+    calls: list[dict] = []
+    merged: list = []
+
+    class StopAfterMergeError(Exception):
+        pass
+
+    def fake_record(suite, task_ids, output_dir, **kwargs):
+        calls.append({"dir": output_dir, **kwargs})
+        return RecordSummary(
+            n_saved=kwargs["episodes_per_task"], n_failed=0, root=output_dir, repo_id="r", wall_time_s=0.0
+        )
+
+    def fake_merge(target, others, repo_id):
+        merged.append((target, list(others), repo_id))
+        raise StopAfterMergeError
+
+    monkeypatch.setattr(record, "record_dataset", fake_record)
+    monkeypatch.setattr(record, "merge_datasets_into", fake_merge)
+    monkeypatch.setattr(tiny_backbone, "write_tiny_backbone", lambda folder: None)
+    out = tmp_path / "qs"
+    argv = ["--output-dir", str(out), "--demos", "5", "--eval-episodes", "3", "--demo-perturb", "d2,d1"]
+    with pytest.raises(StopAfterMergeError):
+        main(argv)
+    assert [(c["perturb"], c["start_init_state"], c["episodes_per_task"]) for c in calls] == [
+        ("none", 3, 2),
+        ("d2", 5, 2),
+        ("d1", 7, 1),
+    ]
+    assert [c["seed"] for c in calls] == [11_000, 11_002, 11_004]
+    assert all(c["action_noise"] == 0.3 for c in calls)
+    target, others, _ = merged[0]
+    assert target == out / "data" and others == [out / "data.part-d2", out / "data.part-d1"]
+    assert [c["dir"] for c in calls] == [target, *others]
+
+    assert main(["--output-dir", str(tmp_path / "bad"), "--demo-perturb", "d9"]) == 2
+    assert "--demo-perturb takes distinct" in capsys.readouterr().err
+    assert not (tmp_path / "bad").exists()

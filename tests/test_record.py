@@ -385,3 +385,25 @@ def test_policy_drives_while_the_expert_labels(libero_assets: Path, tmp_path: Pa
     np.testing.assert_array_equal(share1[0], expert[0])
     np.testing.assert_array_equal(share1[1], expert[1])
     assert not np.allclose(states[-1], expert[0][-1], atol=1e-4)  # and the policy's path differs
+
+
+def test_merge_datasets_into_appends_episodes_in_order_and_removes_the_parts(tmp_path: Path) -> None:
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    from lerobot_dsvla.tools.record import merge_datasets_into
+    from tests.helpers import write_libero_like_dataset
+
+    repo = "local/parts"
+    first = write_libero_like_dataset(tmp_path / "data", repo_id=repo, n_episodes=2, length=6)
+    second = write_libero_like_dataset(tmp_path / "data.part-d1", repo_id=repo, n_episodes=1, length=9)
+    expected = [LeRobotDataset(repo, root=p).hf_dataset["action"] for p in (first, second)]
+    merge_datasets_into(first, [second], repo_id=repo)
+
+    merged = LeRobotDataset(repo, root=first)
+    assert merged.meta.total_episodes == 3 and merged.num_frames == 2 * 6 + 9
+    assert not second.exists() and not (tmp_path / "data-merged").exists()
+    # The first dataset's frames come first, then the appended one's, unchanged.
+    actions = np.stack([np.asarray(a) for a in merged.hf_dataset["action"]])
+    want = np.concatenate([np.stack([np.asarray(a) for a in e]) for e in expected])
+    np.testing.assert_array_equal(actions, want)
+    assert list(merged.hf_dataset["episode_index"][-9:]) == [2] * 9

@@ -54,6 +54,7 @@ class QuickstartConfig:
     demos: int = 20
     demo_noise: float = 0.3
     demo_noise_correlation: float = 0.0
+    demo_perturb: list[str] = field(default_factory=list)
     image_size: int = 64
     train_steps: int = 2000
     batch_size: int = 16
@@ -72,6 +73,57 @@ class QuickstartConfig:
     @property
     def stage_dirs(self) -> dict[str, Path]:
         return {s: self.output_dir / s for s in ("backbone", "data", "train", "benchmark", "report")}
+
+
+@dataclass(frozen=True)
+class DemoPart:
+    """One share of the demonstrations: ``count`` episodes recorded under ``level``, from the
+    initial states ``first_state ..`` (offset from the first state after the evaluation's)."""
+
+    level: str
+    first_state: int
+    count: int
+
+
+def demo_parts(demos: int, perturb_levels: Sequence[str]) -> list[DemoPart]:
+    """Split ``demos`` between clean recording and each perturbation level, as evenly as possible.
+
+    Every part starts from its own initial states (consecutive, disjoint), so the dataset covers as
+    many initial states as a clean-only recording of the same size. Parts come clean first, then in
+    the order given; the first ``demos % parts`` of them get one demonstration more.
+
+    Args:
+        demos: Demonstrations in all.
+        perturb_levels: Levels (``d1``, ``d2``, ...) some demonstrations are recorded under.
+
+    Returns:
+        The parts in recording order, clean first.
+
+    Raises:
+        ValueError: An unknown, repeated or ``none`` level, or fewer demos than parts.
+    """
+    from lerobot_dsvla.envs.perturbation import PERTURBATION_LEVELS
+
+    levels = list(perturb_levels)
+    allowed = [lv for lv in PERTURBATION_LEVELS if lv != "none"]
+    if any(lv not in allowed for lv in levels) or len(set(levels)) != len(levels):
+        raise ValueError(
+            f"--demo-perturb takes distinct comma-separated levels from {', '.join(allowed)}, "
+            f"got {','.join(levels)!r}."
+        )
+    n_parts = 1 + len(levels)
+    if demos < n_parts:
+        raise ValueError(
+            f"--demos {demos} cannot be split between clean recording and {len(levels)} perturbation "
+            f"level(s): give at least {n_parts}."
+        )
+    base, extra = divmod(demos, n_parts)
+    parts, first = [], 0
+    for index, level in enumerate(["none", *levels]):
+        count = base + (1 if index < extra else 0)
+        parts.append(DemoPart(level, first, count))
+        first += count
+    return parts
 
 
 def stage_done(folder: Path) -> bool:
@@ -216,10 +268,11 @@ def run_quickstart(config: QuickstartConfig) -> dict[str, float]:
         Wall time in seconds of each stage run now (skipped stages are absent).
     """
     from lerobot_dsvla.benchmark.run import BenchmarkConfig, PolicySpec, run_benchmark
-    from lerobot_dsvla.tools.record import record_dataset
+    from lerobot_dsvla.tools.record import merge_datasets_into, record_dataset
     from lerobot_dsvla.tools.tiny_backbone import write_tiny_backbone
 
     dirs = config.stage_dirs
+    parts = demo_parts(config.demos, config.demo_perturb)  # checked before any stage runs
     config.output_dir.mkdir(parents=True, exist_ok=True)
     env = subprocess_env(config.torch_threads, config.assets_dir)
     os.environ.update({k: env[k] for k in ("MUJOCO_GL", "OMP_NUM_THREADS")})
@@ -246,34 +299,49 @@ def run_quickstart(config: QuickstartConfig) -> dict[str, float]:
         data = dirs["data"]
         if data.exists():
             shutil.rmtree(data)
-        # Demonstrations come from initial states after the ones the evaluation uses (0..n-1).
-        summary = record_dataset(
-            config.suite,
-            [config.task_id],
-            data,
-            episodes_per_task=config.demos,
-            start_init_state=config.eval_episodes,
-            image_size=config.image_size,
-            repo_id="local/dsvla_quickstart",
-            assets_dir=config.assets_dir,
-            seed=config.seed + 10_000,
-            action_noise=config.demo_noise,
-            action_noise_correlation=config.demo_noise_correlation,
-            # LIBERO's fixed initial states make a soft reset equivalent and skip rebuilding the scene.
-            hard_reset=False,
-        )
+        part_dirs = [data] + [data.with_name(f"{data.name}.part-{part.level}") for part in parts[1:]]
+        saved = failed = 0
+        for part, folder in zip(parts, part_dirs, strict=True):
+            if folder.exists():
+                shutil.rmtree(folder)
+            # Demonstrations come from initial states after the ones the evaluation uses (0..n-1);
+            # episode i of the whole recording resets with seed + 10_000 + i whatever its part.
+            summary = record_dataset(
+                config.suite,
+                [config.task_id],
+                folder,
+                episodes_per_task=part.count,
+                start_init_state=config.eval_episodes + part.first_state,
+                image_size=config.image_size,
+                repo_id="local/dsvla_quickstart",
+                assets_dir=config.assets_dir,
+                seed=config.seed + 10_000 + part.first_state,
+                perturb=part.level,
+                action_noise=config.demo_noise,
+                action_noise_correlation=config.demo_noise_correlation,
+                # LIBERO's fixed initial states make a soft reset equivalent and skip rebuilding the scene.
+                hard_reset=False,
+            )
+            if summary.n_saved == 0:
+                raise RuntimeError(
+                    f"no {part.level} demonstration succeeded ({summary.n_failed} expert episodes failed); "
+                    "the expert cannot record this part, so leave its level out of --demo-perturb."
+                )
+            saved += summary.n_saved
+            failed += summary.n_failed
+        if len(part_dirs) > 1:
+            merge_datasets_into(data, part_dirs[1:], repo_id="local/dsvla_quickstart")
         timings["data"] = time.perf_counter() - start
         mark_stage_done(
             data,
             wall_s=timings["data"],
-            n_saved=summary.n_saved,
-            n_failed=summary.n_failed,
+            n_saved=saved,
+            n_failed=failed,
             action_noise=config.demo_noise,
             action_noise_correlation=config.demo_noise_correlation,
+            parts=[{"level": p.level, "first_state": p.first_state, "count": p.count} for p in parts],
         )
-        print(
-            f"[data] {summary.n_saved} demonstrations saved, {summary.n_failed} failed expert episodes dropped"
-        )
+        print(f"[data] {saved} demonstrations saved, {failed} failed expert episodes dropped")
 
     train_dir = dirs["train"]
     if stage("train"):
@@ -390,6 +458,16 @@ def build_parser() -> argparse.ArgumentParser:
             f"default {defaults.demo_noise_correlation}; 0 draws it afresh every step)."
         ),
     )
+    parser.add_argument(
+        "--demo-perturb",
+        default=",".join(defaults.demo_perturb),
+        help=(
+            "Comma-separated perturbation levels (d1, d2, ...) some demonstrations are recorded under: "
+            "--demos is split evenly between clean recording and each level, from disjoint initial "
+            "states, and the labels stay the expert's commands, so the data shows recoveries "
+            f"(default {','.join(defaults.demo_perturb) or 'none: every demonstration clean'})."
+        ),
+    )
     parser.add_argument("--image-size", type=int, default=defaults.image_size, help="Camera resolution.")
     parser.add_argument("--train-steps", type=int, default=defaults.train_steps)
     parser.add_argument("--batch-size", type=int, default=defaults.batch_size)
@@ -454,6 +532,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         demos=args.demos,
         demo_noise=args.demo_noise,
         demo_noise_correlation=args.demo_noise_correlation,
+        demo_perturb=[lv.strip() for lv in args.demo_perturb.split(",") if lv.strip()],
         image_size=args.image_size,
         train_steps=args.train_steps,
         batch_size=args.batch_size,
@@ -472,6 +551,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     start = time.perf_counter()
     try:
         timings = run_quickstart(config)
+    except ValueError as err:
+        print(f"lerobot-dsvla-quickstart: {err}", file=sys.stderr)
+        return 2
     except RuntimeError as err:
         print(f"lerobot-dsvla-quickstart: {err}", file=sys.stderr)
         return 1

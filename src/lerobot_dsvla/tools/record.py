@@ -407,6 +407,29 @@ def record_dataset(
     return summary
 
 
+def merge_datasets_into(target: Path, others: Sequence[Path], repo_id: str) -> None:
+    """Append the episodes of the datasets at ``others`` to the one at ``target`` (LeRobot's own merge).
+
+    Episode indices follow the order ``target, *others``. The merged dataset replaces ``target``
+    and the folders of ``others`` are removed.
+
+    Args:
+        target: Root of the first dataset; it becomes the merged one.
+        others: Roots of the datasets appended to it, in order.
+        repo_id: Repo id of every dataset (and of the merged one).
+    """
+    from lerobot.datasets.dataset_tools import merge_datasets
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    target = Path(target)
+    datasets = [LeRobotDataset(repo_id, root=p) for p in [target, *others]]
+    merged_root = target.with_name(target.name + "-merged")
+    merge_datasets(datasets, output_repo_id=repo_id, output_dir=merged_root)
+    for path in [target, *others]:
+        shutil.rmtree(path)
+    merged_root.rename(target)
+
+
 def perturb_executed_actions(
     base: Any, perturb: str, action_noise: float, horizon: int, seed: int, correlation: float = 0.0
 ) -> Any:

@@ -138,7 +138,7 @@ def _record(config: StudyConfig, data_dir: Path) -> dict[str, Any]:
 
     Every set starts from the same initial states, those after the evaluation's (``eval_episodes``
     onwards), so no demonstration shares an initial state with a held-out episode."""
-    from lerobot_dsvla.tools.record import record_dataset
+    from lerobot_dsvla.tools.record import merge_datasets_into, record_dataset
 
     levels = ["none", *[lv for lv in config.demo_perturb if lv != "none"]]
     saved, failed = 0, 0
@@ -165,24 +165,13 @@ def _record(config: StudyConfig, data_dir: Path) -> dict[str, Any]:
         saved += summary.n_saved
         failed += summary.n_failed
     if len(levels) > 1:
-        _merge_datasets(tmp, [tmp.with_name(f"{tmp.name}-{lv}") for lv in levels[1:]])
+        merge_datasets_into(
+            tmp, [tmp.with_name(f"{tmp.name}-{lv}") for lv in levels[1:]], repo_id="local/dsvla_study"
+        )
     if data_dir.exists():
         shutil.rmtree(data_dir)
     tmp.rename(data_dir)
     return {"n_saved": saved, "n_failed": failed, "levels": levels}
-
-
-def _merge_datasets(target: Path, others: list[Path]) -> None:
-    """Append the episodes of ``others`` to the dataset at ``target`` (LeRobot's own merge tool)."""
-    from lerobot.datasets.dataset_tools import merge_datasets
-    from lerobot.datasets.lerobot_dataset import LeRobotDataset
-
-    datasets = [LeRobotDataset("local/dsvla_study", root=p) for p in [target, *others]]
-    merged_root = target.with_name(target.name + "-merged")
-    merge_datasets(datasets, output_repo_id="local/dsvla_study", output_dir=merged_root)
-    for path in [target, *others]:
-        shutil.rmtree(path)
-    merged_root.rename(target)
 
 
 def _train_one(
