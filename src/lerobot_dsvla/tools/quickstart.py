@@ -86,18 +86,19 @@ class DemoPart:
 
 
 def demo_parts(demos: int, perturb_levels: Sequence[str]) -> list[DemoPart]:
-    """Split ``demos`` between clean recording and each perturbation level, as evenly as possible.
+    """Split ``demos`` between unperturbed recording and each perturbation level, as evenly as possible.
 
     Every part starts from its own initial states (consecutive, disjoint), so the dataset covers as
-    many initial states as a clean-only recording of the same size. Parts come clean first, then in
-    the order given; the first ``demos % parts`` of them get one demonstration more.
+    many initial states as an unperturbed recording of the same size (``--demo-noise`` applies to
+    every part). Parts come unperturbed (``none``) first, then in the order given; the first
+    ``demos % parts`` of them get one demonstration more.
 
     Args:
         demos: Demonstrations in all.
         perturb_levels: Levels (``d1``, ``d2``, ...) some demonstrations are recorded under.
 
     Returns:
-        The parts in recording order, clean first.
+        The parts in recording order, ``none`` first.
 
     Raises:
         ValueError: An unknown, repeated or ``none`` level, or fewer demos than parts.
@@ -114,8 +115,8 @@ def demo_parts(demos: int, perturb_levels: Sequence[str]) -> list[DemoPart]:
     n_parts = 1 + len(levels)
     if demos < n_parts:
         raise ValueError(
-            f"--demos {demos} cannot be split between clean recording and {len(levels)} perturbation "
-            f"level(s): give at least {n_parts}."
+            f"--demos {demos} cannot be split between unperturbed recording and {len(levels)} "
+            f"perturbation level(s): give at least {n_parts}."
         )
     base, extra = divmod(demos, n_parts)
     parts, first = [], 0
@@ -463,9 +464,9 @@ def build_parser() -> argparse.ArgumentParser:
         default=",".join(defaults.demo_perturb),
         help=(
             "Comma-separated perturbation levels (d1, d2, ...) some demonstrations are recorded under: "
-            "--demos is split evenly between clean recording and each level, from disjoint initial "
+            "--demos is split evenly between unperturbed recording and each level, from disjoint initial "
             "states, and the labels stay the expert's commands, so the data shows recoveries "
-            f"(default {','.join(defaults.demo_perturb) or 'none: every demonstration clean'})."
+            f"(default {','.join(defaults.demo_perturb) or 'none: no demonstration perturbed'})."
         ),
     )
     parser.add_argument("--image-size", type=int, default=defaults.image_size, help="Camera resolution.")
