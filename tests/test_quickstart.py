@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import itertools
 import json
+from pathlib import Path
 
 import pytest
 
@@ -16,8 +17,9 @@ LEVELS = ["none", "d1", "d2", "d3"]
 def test_quickstart_runs_end_to_end_and_resumes(tmp_path, libero_assets, capsys):
     out = tmp_path / "quickstart"
     args = [
-        "--output-dir", str(out), "--demos", "2", "--train-steps", "4", "--batch-size", "4",
-        "--eval-episodes", "1", "--episode-length", "48", "--assets-dir", str(libero_assets),
+        "--output-dir", str(out), "--demos", "2", "--demo-perturb", "d1", "--train-steps", "4",
+        "--batch-size", "4", "--eval-episodes", "1", "--episode-length", "48",
+        "--assets-dir", str(libero_assets),
     ]  # fmt: skip
     assert main(args) == 0
     printed = capsys.readouterr().out
@@ -26,6 +28,12 @@ def test_quickstart_runs_end_to_end_and_resumes(tmp_path, libero_assets, capsys)
         assert (out / stage / ".complete.json").is_file(), stage
     data_marker = json.loads((out / "data" / ".complete.json").read_text())
     assert data_marker["action_noise"] == 0.3 and data_marker["n_saved"] == 2
+    # One unperturbed and one d1 demonstration, merged by LeRobot's own tool into data/.
+    assert [part["level"] for part in data_marker["parts"]] == ["none", "d1"]
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    assert LeRobotDataset("local/dsvla_quickstart", root=out / "data").meta.total_episodes == 2
+    assert not (out / "data.part-d1").exists()
     summary = json.loads((out / "report" / "summary.json").read_text())
     assert set(summary) == {"dsvla_tiny", "scripted_expert", "comparisons", "protocols"}
     for policy in (summary["dsvla_tiny"], summary["scripted_expert"]):
@@ -89,7 +97,10 @@ def test_noise_correlation_and_train_workers_reach_their_stages(tmp_path, monkey
 
 
 def test_demo_parts_split_the_demos_over_disjoint_initial_states():
-    from lerobot_dsvla.tools.quickstart import DemoPart, demo_parts
+    from lerobot_dsvla.tools.quickstart import DemoPart, QuickstartConfig, demo_parts
+
+    # The quickstart's default: a third of the demonstrations each under d1 and d2.
+    assert QuickstartConfig(output_dir=Path(".")).demo_perturb == ["d1", "d2"]
 
     assert demo_parts(20, []) == [DemoPart("none", 0, 20)]
     parts = demo_parts(20, ["d1", "d2"])

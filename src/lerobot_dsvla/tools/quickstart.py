@@ -5,7 +5,8 @@ Stages, each in its own folder under ``--output-dir`` and skipped when already c
 1. ``backbone/``  a tiny random Qwen2.5-VL with a locally built tokenizer (no download);
 2. ``data/``      scripted-expert demonstrations on one LIBERO task, recorded from initial
    states the evaluation does not use, into a LeRobotDataset v3, with noise injected into the
-   executed motion (the labels stay the expert's commands) so the policy learns to recover;
+   executed motion and a third of them each under d1 and d2 (the labels stay the expert's
+   commands) so the policy learns to recover;
 3. ``train/``     DS-VLA trained on them with ``lerobot-train``;
 4. ``benchmark/`` ``lerobot-dsvla-benchmark``: the trained policy and the expert, clean and under
    d1-d3, through ``lerobot-eval`` on the ``libero_perturbed`` env;
@@ -54,7 +55,7 @@ class QuickstartConfig:
     demos: int = 20
     demo_noise: float = 0.3
     demo_noise_correlation: float = 0.0
-    demo_perturb: list[str] = field(default_factory=list)
+    demo_perturb: list[str] = field(default_factory=lambda: ["d1", "d2"])
     image_size: int = 64
     train_steps: int = 2000
     batch_size: int = 16
