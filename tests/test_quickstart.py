@@ -170,3 +170,17 @@ def test_demo_perturb_records_one_part_per_level_and_merges_them(tmp_path, monke
     assert main(["--output-dir", str(tmp_path / "bad"), "--demo-perturb", "d9"]) == 2
     assert "--demo-perturb takes distinct" in capsys.readouterr().err
     assert not (tmp_path / "bad").exists()
+
+
+@pytest.mark.slow
+@pytest.mark.libero
+def test_the_default_recipe_succeeds_clean(tmp_path, libero_assets):
+    """The README's recipe at full size (20 demonstrations, 2000 steps, 10 held-out episodes), clean
+    only and without the expert's row: the tiny DS-VLA must succeed at least once. About 25 min on
+    2 CPU cores; the README states the range it lands in (0-20 % over three seeds)."""
+    out = tmp_path / "quickstart"
+    args = ["--output-dir", str(out), "--levels", "none", "--no-expert", "--assets-dir", str(libero_assets)]
+    assert main(args) == 0
+    cell = json.loads((out / "report" / "summary.json").read_text())["dsvla_tiny"]["none"]["libero_object"]
+    assert cell["n_episodes"] == 10
+    assert cell["success_rate"] > 0.0, "the tiny DS-VLA failed every clean episode of the default recipe"
