@@ -727,7 +727,8 @@ def _parse_shard(text: str) -> tuple[int, int]:
         raise argparse.ArgumentTypeError(f"--shard expects K/N, e.g. 0/4; got {text!r}") from None
 
 
-def _csv(text: str) -> list[str]:
+def comma_list(text: str) -> list[str]:
+    """``"a, b,,c"`` -> ``["a", "b", "c"]``: a comma-separated option's items, blanks dropped."""
     return [t.strip() for t in text.split(",") if t.strip()]
 
 
@@ -756,11 +757,11 @@ def build_parser() -> argparse.ArgumentParser:
         help="Policy to evaluate (repeatable): checkpoint folder or Hub id, or NAME=expert.",
     )
     parser.add_argument(
-        "--suites", type=_csv, default=",".join(LIBERO_SUITES), help="Comma-separated LIBERO suites."
+        "--suites", type=comma_list, default=",".join(LIBERO_SUITES), help="Comma-separated LIBERO suites."
     )
     parser.add_argument(
         "--levels",
-        type=_csv,
+        type=comma_list,
         default=",".join(DEFAULT_LEVELS),
         help=f"Comma-separated perturbation levels, from {', '.join(PERTURBATION_LEVELS)}.",
     )
@@ -778,7 +779,7 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--n-episodes", type=int, default=50, help="Episodes per task (LIBERO: 50).")
     parser.add_argument(
         "--task-ids",
-        type=lambda s: [int(t) for t in _csv(s)],
+        type=lambda s: [int(t) for t in comma_list(s)],
         default=None,
         help="Restrict every suite to these comma-separated task ids (default: all 10).",
     )

@@ -29,11 +29,11 @@ import sys
 import time
 from collections.abc import Iterator, Sequence
 from contextlib import contextmanager
-from dataclasses import dataclass, field
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
-from lerobot_dsvla.envs.perturbation import DEFAULT_LEVELS
+from lerobot_dsvla.envs.perturbation import DEFAULT_LEVELS, PERTURBATION_LEVELS
 from lerobot_dsvla.presets import tiny_cpu_policy
 
 logger = logging.getLogger(__name__)
@@ -104,8 +104,6 @@ def demo_parts(demos: int, perturb_levels: Sequence[str]) -> list[DemoPart]:
     Raises:
         ValueError: An unknown, repeated or ``none`` level, or fewer demos than parts.
     """
-    from lerobot_dsvla.envs.perturbation import PERTURBATION_LEVELS
-
     levels = list(perturb_levels)
     allowed = [lv for lv in PERTURBATION_LEVELS if lv != "none"]
     if any(lv not in allowed for lv in levels) or len(set(levels)) != len(levels):
@@ -341,7 +339,7 @@ def run_quickstart(config: QuickstartConfig) -> dict[str, float]:
             n_failed=failed,
             action_noise=config.demo_noise,
             action_noise_correlation=config.demo_noise_correlation,
-            parts=[{"level": p.level, "first_state": p.first_state, "count": p.count} for p in parts],
+            parts=[asdict(p) for p in parts],
         )
         print(f"[data] {saved} demonstrations saved, {failed} failed expert episodes dropped")
 
@@ -512,6 +510,8 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: Sequence[str] | None = None) -> int:
     """CLI entry point; returns the exit code."""
+    from lerobot_dsvla.benchmark.run import comma_list
+
     logging.basicConfig(level=logging.INFO, format="%(message)s")
     args = build_parser().parse_args(argv)
     overrides = {}
@@ -534,14 +534,14 @@ def main(argv: Sequence[str] | None = None) -> int:
         demos=args.demos,
         demo_noise=args.demo_noise,
         demo_noise_correlation=args.demo_noise_correlation,
-        demo_perturb=[lv.strip() for lv in args.demo_perturb.split(",") if lv.strip()],
+        demo_perturb=comma_list(args.demo_perturb),
         image_size=args.image_size,
         train_steps=args.train_steps,
         batch_size=args.batch_size,
         train_workers=args.train_workers,
         eval_episodes=args.eval_episodes,
         expert_episodes=args.expert_episodes,
-        levels=[lv.strip() for lv in args.levels.split(",") if lv.strip()],
+        levels=comma_list(args.levels),
         episode_length=args.episode_length,
         include_expert=not args.no_expert,
         torch_threads=args.torch_threads,

@@ -357,6 +357,8 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: Sequence[str] | None = None) -> int:
     """CLI entry point; returns the exit code."""
+    from lerobot_dsvla.benchmark.run import comma_list
+
     logging.basicConfig(level=logging.INFO, format="%(message)s")
     args = build_parser().parse_args(argv)
     try:
@@ -370,13 +372,13 @@ def main(argv: Sequence[str] | None = None) -> int:
             demos_per_task=args.demos_per_task,
             demo_noise=args.demo_noise,
             demo_noise_correlation=args.demo_noise_correlation,
-            demo_perturb=[lv.strip() for lv in args.demo_perturb.split(",") if lv.strip()],
+            demo_perturb=comma_list(args.demo_perturb),
             variants=variants,
             seeds=args.seeds,
             train_steps=args.train_steps,
             batch_size=args.batch_size,
             eval_episodes=args.eval_episodes,
-            levels=[lv.strip() for lv in args.levels.split(",") if lv.strip()],
+            levels=comma_list(args.levels),
             image_size=args.image_size,
             episode_length=args.episode_length,
             jobs=args.jobs,
