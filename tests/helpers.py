@@ -3,6 +3,9 @@
 from __future__ import annotations
 
 import json
+import os
+import subprocess
+import sys
 from pathlib import Path
 from typing import Any
 
@@ -60,6 +63,31 @@ def random_batch(batch_size: int = 2, image_size: int = 64, history: int = 16, c
         "action_is_pad": torch.zeros(batch_size, chunk, dtype=torch.bool),
         "task": [TASK] * batch_size,
     }
+
+
+def lerobot_train(args: list[str]) -> subprocess.CompletedProcess:
+    """``lerobot-train`` in a subprocess, offline, one torch thread, output captured."""
+    env = {**os.environ, "OMP_NUM_THREADS": "1", "HF_HUB_OFFLINE": "1"}
+    command = [sys.executable, "-m", "lerobot.scripts.lerobot_train", *args]
+    return subprocess.run(
+        command, capture_output=True, text=True, env=env, stdin=subprocess.DEVNULL, timeout=900
+    )
+
+
+TINY_PRESET = Path(__file__).resolve().parents[1] / "configs/policy/dsvla_tiny_cpu.json"
+
+
+def train_tiny(
+    backbone: Path, dataset: Path, repo_id: str, output_dir: Path, batch_size: int = 4
+) -> subprocess.CompletedProcess:
+    """Two ``lerobot-train`` steps of the tiny preset (32 neurons) on a local dataset; one checkpoint."""
+    return lerobot_train([
+        f"--config_path={TINY_PRESET}",
+        f"--policy.vlm_model_name={backbone}", "--policy.head_hidden_size=32",
+        f"--dataset.repo_id={repo_id}", f"--dataset.root={dataset}",
+        "--steps=2", f"--batch_size={batch_size}", "--save_freq=2", "--log_freq=1",
+        f"--output_dir={output_dir}", "--wandb.enable=false",
+    ])  # fmt: skip
 
 
 def write_libero_like_dataset(

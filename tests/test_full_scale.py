@@ -7,7 +7,6 @@ import contextlib
 import importlib.util
 import io
 import json
-import os
 import subprocess
 import sys
 from pathlib import Path
@@ -24,7 +23,7 @@ from lerobot_dsvla.tools.tiny_backbone import (
     qwen2_5_vl_3b_config,
     write_tiny_backbone,
 )
-from tests.helpers import libero_policy_features, random_batch, tiny_config
+from tests.helpers import libero_policy_features, random_batch, tiny_config, train_tiny
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -260,17 +259,6 @@ def test_video_dataset_loads_the_state_history_and_one_camera_frame(video_datase
 
 def test_train_from_a_video_dataset(video_dataset, backbone, tmp_path):
     out = tmp_path / "train"
-    env = {**os.environ, "OMP_NUM_THREADS": "1", "HF_HUB_OFFLINE": "1"}
-    command = [
-        sys.executable, "-m", "lerobot.scripts.lerobot_train",
-        f"--config_path={REPO / 'configs/policy/dsvla_tiny_cpu.json'}",
-        f"--policy.vlm_model_name={backbone}", "--policy.head_hidden_size=32",
-        "--dataset.repo_id=local/libero_video", f"--dataset.root={video_dataset}",
-        "--steps=2", "--batch_size=2", "--save_freq=2", "--log_freq=1",
-        f"--output_dir={out}", "--wandb.enable=false",
-    ]  # fmt: skip
-    result = subprocess.run(
-        command, capture_output=True, text=True, env=env, stdin=subprocess.DEVNULL, timeout=900
-    )
+    result = train_tiny(backbone, video_dataset, "local/libero_video", out, batch_size=2)
     assert result.returncode == 0, result.stdout[-3000:] + result.stderr[-3000:]
     assert (out / "checkpoints" / "last" / "pretrained_model" / "model.safetensors").is_file()

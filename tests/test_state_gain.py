@@ -2,11 +2,7 @@
 
 from __future__ import annotations
 
-import os
 import re
-import subprocess
-import sys
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -24,9 +20,7 @@ from lerobot_dsvla.analysis.state_gain import (
     policy_gains,
     select_frames,
 )
-from tests.helpers import write_libero_like_dataset
-
-REPO = Path(__file__).resolve().parents[1]
+from tests.helpers import train_tiny, write_libero_like_dataset
 
 
 def test_demonstration_slopes_recover_a_proportional_controller():
@@ -110,18 +104,7 @@ def trained(tmp_path_factory, backbone):
     root = tmp_path_factory.mktemp("gain")
     dataset = write_libero_like_dataset(root / "data", n_episodes=2, length=20)
     out = root / "train"
-    command = [
-        sys.executable, "-m", "lerobot.scripts.lerobot_train",
-        f"--config_path={REPO / 'configs/policy/dsvla_tiny_cpu.json'}",
-        f"--policy.vlm_model_name={backbone}", "--policy.head_hidden_size=32",
-        "--dataset.repo_id=local/libero_like", f"--dataset.root={dataset}",
-        "--steps=2", "--batch_size=4", "--save_freq=2", "--log_freq=1",
-        f"--output_dir={out}", "--wandb.enable=false",
-    ]  # fmt: skip
-    env = {**os.environ, "OMP_NUM_THREADS": "1", "HF_HUB_OFFLINE": "1"}
-    result = subprocess.run(
-        command, capture_output=True, text=True, env=env, stdin=subprocess.DEVNULL, timeout=900
-    )
+    result = train_tiny(backbone, dataset, "local/libero_like", out)
     assert result.returncode == 0, result.stdout[-3000:] + result.stderr[-3000:]
     return out / "checkpoints" / "last" / "pretrained_model", dataset
 

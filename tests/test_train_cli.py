@@ -3,9 +3,6 @@
 from __future__ import annotations
 
 import json
-import os
-import subprocess
-import sys
 from pathlib import Path
 
 import pytest
@@ -13,17 +10,9 @@ import torch
 
 from lerobot_dsvla.policies.dsvla.modeling_dsvla import DSVLAPolicy
 from lerobot_dsvla.tools.quickstart import TINY_CPU_POLICY
-from tests.helpers import write_libero_like_dataset
+from tests.helpers import lerobot_train, train_tiny, write_libero_like_dataset
 
 REPO = Path(__file__).resolve().parents[1]
-
-
-def lerobot_train(args: list[str]) -> subprocess.CompletedProcess:
-    env = {**os.environ, "OMP_NUM_THREADS": "1", "HF_HUB_OFFLINE": "1"}
-    command = [sys.executable, "-m", "lerobot.scripts.lerobot_train", *args]
-    return subprocess.run(
-        command, capture_output=True, text=True, env=env, stdin=subprocess.DEVNULL, timeout=900
-    )
 
 
 @pytest.fixture(scope="module")
@@ -44,14 +33,7 @@ def test_tiny_cpu_preset_is_one_file_shipped_with_the_package():
 
 def test_train_writes_a_checkpoint_that_loads(dataset, backbone, tmp_path):
     out = tmp_path / "train"
-    result = lerobot_train([
-        f"--config_path={REPO / 'configs/policy/dsvla_tiny_cpu.json'}",
-        f"--policy.vlm_model_name={backbone}",
-        "--policy.head_hidden_size=32",
-        "--dataset.repo_id=local/libero_like", f"--dataset.root={dataset}",
-        "--steps=2", "--batch_size=4", "--save_freq=2", "--log_freq=1",
-        f"--output_dir={out}", "--wandb.enable=false",
-    ])  # fmt: skip
+    result = train_tiny(backbone, dataset, "local/libero_like", out)
     assert result.returncode == 0, result.stdout[-3000:] + result.stderr[-3000:]
     log = result.stdout + result.stderr
     assert "l1_round0" in log and "l1_round1" in log  # the policy's loss terms reach LeRobot's logs
