@@ -135,6 +135,7 @@ def test_cli_errors_say_what_to_change(trained, tmp_path, capsys):
         (["--near", "100,100", "--radius", "0.01"], "No frame lies within 0.01"),
         (["--state-dims", "0,8"], r"--state-dims \[8\] out of range: the state has 8 dims"),
         (["--action-dims", "7"], r"--action-dims \[7\] out of range"),
+        (["--frames", "0"], "--frames must be at least 1"),
     ]
     for extra, message in cases:
         with pytest.raises(SystemExit) as exit_info:

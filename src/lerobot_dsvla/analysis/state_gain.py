@@ -270,7 +270,7 @@ def _check_dims(dims: Sequence[int], size: int, what: str) -> None:
         raise StateGainError(f"--{what}-dims {bad} out of range: the {what} has {size} dims (0..{size - 1}).")
 
 
-def _normaliser_steps(preprocessor: Any) -> Any:
+def _normaliser_step(preprocessor: Any) -> Any:
     for step in getattr(preprocessor, "steps", []):
         if hasattr(step, "norm_map") and hasattr(step, "stats"):
             return step
@@ -319,7 +319,7 @@ def measure_state_gain(
     policy = get_policy_class(config.type).from_pretrained(policy_path, config=config)
     policy.eval()
     preprocessor, _ = make_pre_post_processors(config, pretrained_path=str(policy_path))
-    normaliser = _normaliser_steps(preprocessor)
+    normaliser = _normaliser_step(preprocessor)
     mode = normaliser.norm_map.get("ACTION")
     action_dim = config.output_features[ACTION].shape[0]
     scale = action_scale(getattr(mode, "value", str(mode)), normaliser.stats.get(ACTION, {}), action_dim)
@@ -393,15 +393,23 @@ def main(argv: Sequence[str] | None = None) -> int:
         "--repo-id", default="local/dataset", help="the dataset's repo id (any for local data)"
     )
     parser.add_argument("--episodes", type=_ints, help="episodes to use, e.g. 0,1,2 (default: all)")
-    parser.add_argument("--near", type=_floats, help="keep frames near this point of the first state dims")
+    parser.add_argument(
+        "--near",
+        type=_floats,
+        help="keep frames near this point of the first state dims (write --near=-0.1,... if it starts with -)",
+    )
     parser.add_argument("--radius", type=float, help="distance from --near, in state units")
     parser.add_argument("--frames", type=int, default=256, help="at most this many frames (default 256)")
     parser.add_argument("--delta", type=float, default=0.01, help="state shift, state units (default 0.01)")
     parser.add_argument("--state-dims", type=_ints, default=list(DEFAULT_DIMS), help="default 0,1,2")
     parser.add_argument("--action-dims", type=_ints, default=list(DEFAULT_DIMS), help="default 0,1,2")
-    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument(
+        "--seed", type=int, default=0, help="seed of the frame draw and of the policy's calls"
+    )
     parser.add_argument("--output", type=Path, help="also write the table to this Markdown file")
     args = parser.parse_args(argv)
+    if args.frames < 1:
+        parser.exit(2, f"lerobot-dsvla-state-gain: error: --frames must be at least 1, got {args.frames}.\n")
     if not (args.policy / "config.json").is_file():
         parser.exit(2, f"lerobot-dsvla-state-gain: error: {args.policy} has no config.json; pass a "
                     "checkpoint's pretrained_model folder.\n")  # fmt: skip
