@@ -225,8 +225,7 @@ def policy_gains(
     Raises:
         StateGainError: If a batch has no state or ``delta`` is not positive.
     """
-    if delta <= 0:
-        raise StateGainError(f"--delta must be positive, got {delta}.")
+    _check_delta(delta)
     actions = list(action_dims)
     first = np.zeros((len(state_dims), len(actions)))
     executed = np.zeros_like(first)
@@ -264,6 +263,11 @@ def _dim_names(features: Mapping[str, Any], key: str, dims: Sequence[int], prefi
     return tuple(f"{prefix}[{d}]" for d in dims)
 
 
+def _check_delta(delta: float) -> None:
+    if delta <= 0:
+        raise StateGainError(f"--delta must be positive, got {delta}.")
+
+
 def _check_dims(dims: Sequence[int], size: int, what: str) -> None:
     bad = [d for d in dims if not 0 <= d < size]
     if bad:
@@ -271,8 +275,10 @@ def _check_dims(dims: Sequence[int], size: int, what: str) -> None:
 
 
 def _normaliser_step(preprocessor: Any) -> Any:
+    from lerobot.processor.normalize_processor import NormalizerProcessorStep
+
     for step in getattr(preprocessor, "steps", []):
-        if hasattr(step, "norm_map") and hasattr(step, "stats"):
+        if isinstance(step, NormalizerProcessorStep):
             return step
     raise StateGainError("The policy's preprocessor has no normaliser step; cannot convert its actions.")
 
@@ -304,7 +310,8 @@ def measure_state_gain(
         batch_size: Frames per forward pass.
 
     Raises:
-        StateGainError: For bad dims, an empty selection or a policy without a state input.
+        StateGainError: For bad dims or ``delta``, an empty selection or a policy without a state
+            input; all but the last found before the policy's weights are loaded.
     """
     from lerobot.configs.policies import PreTrainedConfig
     from lerobot.datasets.factory import resolve_delta_timestamps
@@ -313,16 +320,11 @@ def measure_state_gain(
 
     import lerobot_dsvla  # noqa: F401  (registers DS-VLA and the dataset hooks)
 
+    _check_delta(delta)
     config = PreTrainedConfig.from_pretrained(policy_path)
     if OBS_STATE not in config.input_features:
         raise StateGainError(f"The policy at {policy_path} takes no {OBS_STATE!r}; there is no state gain.")
-    policy = get_policy_class(config.type).from_pretrained(policy_path, config=config)
-    policy.eval()
-    preprocessor, _ = make_pre_post_processors(config, pretrained_path=str(policy_path))
-    normaliser = _normaliser_step(preprocessor)
-    mode = normaliser.norm_map.get("ACTION")
-    action_dim = config.output_features[ACTION].shape[0]
-    scale = action_scale(getattr(mode, "value", str(mode)), normaliser.stats.get(ACTION, {}), action_dim)
+    executed_steps = getattr(config, "n_action_steps", 1)
 
     meta = LeRobotDatasetMetadata(repo_id, root=dataset_root)
     dataset = LeRobotDataset(
@@ -339,6 +341,15 @@ def measure_state_gain(
     frames = select_frames(states, near, radius, max_frames, seed)
     slopes, r2 = demonstration_slopes(states[frames], labels[frames], state_dims, action_dims)
 
+    # The data checks above come first, so a bad selection fails before a large policy loads.
+    policy = get_policy_class(config.type).from_pretrained(policy_path, config=config)
+    policy.eval()
+    preprocessor, _ = make_pre_post_processors(config, pretrained_path=str(policy_path))
+    normaliser = _normaliser_step(preprocessor)
+    mode = normaliser.norm_map.get("ACTION")
+    action_dim = config.output_features[ACTION].shape[0]
+    scale = action_scale(getattr(mode, "value", str(mode)), normaliser.stats.get(ACTION, {}), action_dim)
+
     def batches() -> Iterable[dict[str, Any]]:
         for start in range(0, len(frames), batch_size):
             items = [dataset[int(i)] for i in frames[start : start + batch_size]]
@@ -349,7 +360,7 @@ def measure_state_gain(
             return policy.predict_action_chunk(preprocessor(batch))
 
     first, executed = policy_gains(
-        predict, batches(), state_dims, action_dims, delta, scale, getattr(config, "n_action_steps", 1), seed
+        predict, batches(), state_dims, action_dims, delta, scale, executed_steps, seed
     )
     return StateGain(
         state_dims=tuple(state_dims),
@@ -362,22 +373,24 @@ def measure_state_gain(
         demonstrations_r2=r2,
         first_action=first,
         executed=executed,
-        executed_steps=getattr(config, "n_action_steps", 1),
+        executed_steps=executed_steps,
     )
 
 
-def _floats(text: str) -> list[float]:
-    try:
-        return [float(x) for x in text.split(",") if x.strip()]
-    except ValueError as e:
-        raise argparse.ArgumentTypeError(f"expected comma-separated numbers, got {text!r}") from e
+def _comma_separated(cast: Callable[[str], Any], kind: str) -> Callable[[str], list[Any]]:
+    """An argparse type for a comma-separated list of ``kind`` (blanks dropped)."""
+
+    def parse(text: str) -> list[Any]:
+        try:
+            return [cast(x) for x in text.split(",") if x.strip()]
+        except ValueError as e:
+            raise argparse.ArgumentTypeError(f"expected comma-separated {kind}, got {text!r}") from e
+
+    return parse
 
 
-def _ints(text: str) -> list[int]:
-    try:
-        return [int(x) for x in text.split(",") if x.strip()]
-    except ValueError as e:
-        raise argparse.ArgumentTypeError(f"expected comma-separated integers, got {text!r}") from e
+_floats = _comma_separated(float, "numbers")
+_ints = _comma_separated(int, "integers")
 
 
 def main(argv: Sequence[str] | None = None) -> int:
