@@ -78,15 +78,22 @@ TINY_PRESET = Path(__file__).resolve().parents[1] / "configs/policy/dsvla_tiny_c
 
 
 def train_tiny(
-    backbone: Path, dataset: Path, repo_id: str, output_dir: Path, batch_size: int = 4
+    backbone: Path,
+    dataset: Path,
+    repo_id: str,
+    output_dir: Path,
+    batch_size: int = 4,
+    extra: list[str] | None = None,
 ) -> subprocess.CompletedProcess:
-    """Two ``lerobot-train`` steps of the tiny preset (32 neurons) on a local dataset; one checkpoint."""
+    """Two ``lerobot-train`` steps of the tiny preset (32 neurons) on a local dataset; one checkpoint.
+
+    ``extra`` arguments go last, so they override the preset's."""
     return lerobot_train([
         f"--config_path={TINY_PRESET}",
         f"--policy.vlm_model_name={backbone}", "--policy.head_hidden_size=32",
         f"--dataset.repo_id={repo_id}", f"--dataset.root={dataset}",
         "--steps=2", f"--batch_size={batch_size}", "--save_freq=2", "--log_freq=1",
-        f"--output_dir={output_dir}", "--wandb.enable=false",
+        f"--output_dir={output_dir}", "--wandb.enable=false", *(extra or []),
     ])  # fmt: skip
 
 
@@ -96,14 +103,20 @@ def write_libero_like_dataset(
     n_episodes: int = 2,
     length: int = 24,
     image_size: int = 64,
+    action_space: str = "delta",
 ) -> Path:
-    """A local LeRobotDataset v3 with LIBERO's feature keys and smooth random trajectories."""
+    """A local LeRobotDataset v3 with LIBERO's feature keys and smooth random trajectories.
+
+    ``action_space="eef_target"`` labels dims 0-2 as end-effector targets, as
+    ``lerobot-dsvla-record --action-space eef_target`` does."""
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    from lerobot_dsvla.envs.eef_target import delta_to_eef_target
 
     dataset = LeRobotDataset.create(
         repo_id=repo_id,
         fps=FPS,
-        features=dataset_features(image_size),
+        features=dataset_features(image_size, action_space=action_space),
         root=root,
         robot_type="panda",
         use_videos=False,
@@ -115,6 +128,8 @@ def write_libero_like_dataset(
             action = np.clip(rng.normal(scale=0.3, size=7), -1, 1).astype(np.float32)
             action[6] = 1.0 if rng.random() > 0.5 else -1.0
             state = (state + 0.05 * np.concatenate([action, [action[6]]])).astype(np.float32)
+            # The frame's own state gives the end-effector position the target is taken from.
+            label = delta_to_eef_target(action, state[:3]) if action_space == "eef_target" else action
             dataset.add_frame(
                 {
                     "observation.images.image": rng.integers(
@@ -124,7 +139,7 @@ def write_libero_like_dataset(
                         0, 255, (image_size, image_size, 3), dtype=np.uint8
                     ),
                     "observation.state": state,
-                    "action": action,
+                    "action": label,
                     "task": TASK,
                 }
             )

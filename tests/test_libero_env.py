@@ -12,6 +12,7 @@ import pytest
 
 from lerobot_dsvla.envs import ActionPerturbationWrapper, PerturbationProtocol
 from lerobot_dsvla.envs.configs import PAPER_HORIZONS, LiberoPerturbedEnvConfig, PerturbationConfigError
+from lerobot_dsvla.envs.eef_target import delta_to_eef_target
 from lerobot_dsvla.envs.perturbation import PERTURBATION_LEVELS, PERTURBATION_PRESETS
 
 pytestmark = pytest.mark.libero
@@ -107,6 +108,27 @@ def test_bad_perturbation_setting_is_the_last_line_lerobot_eval_prints():
     assert result.returncode != 0
     last = result.stderr.strip().splitlines()[-1]
     assert "unknown perturbation level --env.perturb=d9; choose one of none, d1, d1_printed, d2, d3." in last
+
+
+def test_eef_target_actions_move_the_arm_as_the_deltas_they_stand_for(libero_assets):
+    """Same episode twice: LIBERO's deltas, then targets made of them; the arm moves the same."""
+    paths = {}
+    for space in ("delta", "eef_target"):
+        _, vec_env = make_env("libero_object", "d2", action_space=space)
+        try:
+            obs, _ = vec_env.reset(seed=1000)
+            path = []
+            for _ in range(14):  # into d2's window (from step 10), so the perturbation acts on the deltas
+                eef = obs["robot_state"]["eef"]["pos"][0]
+                action = ACTION if space == "delta" else delta_to_eef_target(ACTION, eef)
+                obs, _, _, _, info = vec_env.step(action[None])
+                path.append(obs["robot_state"]["eef"]["pos"][0].copy())
+                np.testing.assert_allclose(info["perturbation"]["policy_action"][0], ACTION, atol=1e-5)
+            paths[space] = np.array(path)
+        finally:
+            vec_env.close()
+    np.testing.assert_allclose(paths["eef_target"], paths["delta"], atol=1e-6)
+    assert np.linalg.norm(paths["delta"][-1] - paths["delta"][0]) > 0.01  # the arm did move
 
 
 def test_async_vector_env_gives_paired_per_episode_perturbations(libero_assets):

@@ -179,6 +179,39 @@ def test_all_failed_writes_nothing(
     assert contents(root) == before and siblings(root) == []
 
 
+@pytest.mark.libero
+def test_eef_target_labels_are_the_goals_of_the_same_episodes_deltas(
+    libero_assets: Path, tmp_path: Path
+) -> None:
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    recorded = {}
+    for space in ("delta", "eef_target"):
+        root = tmp_path / space
+        # keep_failed: 20 steps do not finish the task, and the two recordings must be the same episode.
+        record_dataset(
+            "libero_object", [0], root, image_size=32, max_steps=20, hard_reset=False, progress=False,
+            action_noise=0.3, keep_failed=True, action_space=space, repo_id=REPO_ID,
+        )  # fmt: skip
+        ds = LeRobotDataset(REPO_ID, root=root)
+        frames = [ds.hf_dataset[i] for i in range(len(ds.hf_dataset))]
+        recorded[space] = (
+            torch.stack([f["observation.state"] for f in frames]).numpy(),
+            torch.stack([f["action"] for f in frames]).numpy(),
+            ds.features["action"]["names"],
+        )
+    (state, delta, delta_names), (target_state, target, target_names) = (
+        recorded["delta"],
+        recorded["eef_target"],
+    )
+    assert delta_names == ACTION_NAMES and target_names[:3] == ["target_x", "target_y", "target_z"]
+    np.testing.assert_array_equal(target_state, state)  # the same episode, frame for frame
+    np.testing.assert_allclose(target[:, :3], state[:, :3] + 0.05 * delta[:, :3], atol=1e-6)
+    np.testing.assert_array_equal(target[:, 3:], delta[:, 3:])
+    args = build_parser().parse_args([*BASE_ARGS, "--output-dir", "x", "--action-space", "eef_target"])
+    assert args.action_space == "eef_target"
+
+
 def test_action_noise_perturbs_only_the_executed_translation() -> None:
     from tests.helpers import RecordingEnv
 

@@ -148,3 +148,27 @@ def test_cli_errors_say_what_to_change(trained, tmp_path, capsys):
     with pytest.raises(SystemExit) as exit_info:
         main(["--policy", str(checkpoint), "--dataset-root", str(tmp_path)])
     assert exit_info.value.code == 2 and "not a LeRobotDataset root" in capsys.readouterr().err
+
+
+def test_target_gains_read_as_the_deltas_the_post_processor_executes():
+    from lerobot_dsvla.analysis.state_gain import target_gains_to_delta_gains, targets_to_deltas
+    from lerobot_dsvla.envs.eef_target import delta_to_eef_target
+
+    rng = np.random.default_rng(1)
+    states, deltas = rng.normal(size=(50, 8)), rng.uniform(-1, 1, size=(50, 7))
+    np.testing.assert_allclose(
+        targets_to_deltas(delta_to_eef_target(deltas, states[:, :3]), states, 0.05), deltas
+    )
+    # A policy that always names one target (gain 0) servoes: -0.2 units per cm on the diagonal.
+    # One that names "1 cm ahead of wherever the arm is" (gain 1 cm per cm) replays: no feedback.
+    state_dims, action_dims = (0, 1, 2), (0, 1, 2, 6)
+    fixed = np.zeros((3, 4))
+    follows = np.zeros((3, 4))
+    follows[[0, 1, 2], [0, 1, 2]] = 0.01
+    follows[0, 3] = 0.3  # the gripper is no translation and keeps its gain
+    np.testing.assert_allclose(
+        target_gains_to_delta_gains(fixed, state_dims, action_dims, 0.01, 0.05), -0.2 * np.eye(3, 4)
+    )
+    converted = target_gains_to_delta_gains(follows, state_dims, action_dims, 0.01, 0.05)
+    np.testing.assert_allclose(converted[:, :3], 0.0, atol=1e-12)
+    assert converted[0, 3] == 0.3

@@ -19,6 +19,12 @@ around the grasp, where the feedback decides success. Works for any LeRobot poli
 ``observation.state`` input and a ``predict_action_chunk`` method; a stochastic policy is called with
 the same seed for every shifted copy.
 
+A DS-VLA checkpoint trained on end-effector targets (``--policy.action_space=eef_target``) and a
+dataset of targets (``lerobot-dsvla-record --action-space eef_target``) are both read in LIBERO's
+delta commands, the actions the controller executes: the policy's post-processor computes
+``delta = (target - eef) / metres_per_unit``, so its gain is ``(target gain - delta) /
+metres_per_unit`` in the translation dims, and the labels are converted frame by frame.
+
 Usage::
 
     lerobot-dsvla-state-gain --policy CHECKPOINT --dataset-root DATA [--episodes 0,1,2] \\
@@ -37,6 +43,9 @@ from typing import Any
 import numpy as np
 import torch
 from torch import Tensor
+
+from lerobot_dsvla.envs.perturbation import METRES_PER_ACTION_UNIT
+from lerobot_dsvla.policies.dsvla.configuration_dsvla import EEF_TARGET_NAMES
 
 OBS_STATE = "observation.state"
 ACTION = "action"
@@ -274,6 +283,34 @@ def _check_dims(dims: Sequence[int], size: int, what: str) -> None:
         raise StateGainError(f"--{what}-dims {bad} out of range: the {what} has {size} dims (0..{size - 1}).")
 
 
+def targets_to_deltas(labels: np.ndarray, states: np.ndarray, metres_per_unit: float) -> np.ndarray:
+    """End-effector target labels -> the delta commands they stand for (dims 0-2; copies the rest)."""
+    out = np.array(labels, dtype=float)
+    out[:, :3] = (out[:, :3] - states[:, :3]) / metres_per_unit
+    return out
+
+
+def target_gains_to_delta_gains(
+    gains: np.ndarray,
+    state_dims: Sequence[int],
+    action_dims: Sequence[int],
+    delta: float,
+    metres_per_unit: float,
+) -> np.ndarray:
+    """Gains of predicted targets -> gains of the deltas a target post-processor executes.
+
+    ``delta_cmd = (target - eef) / metres_per_unit``: shifting end-effector dim ``i`` (state dims 0-2)
+    by ``delta`` shifts the subtracted ``eef`` of action dim ``i`` by the same amount.
+    """
+    out = np.array(gains, dtype=float)
+    for col, action_dim in enumerate(action_dims):
+        if action_dim >= 3:
+            continue
+        for row, state_dim in enumerate(state_dims):
+            out[row, col] = (gains[row, col] - (delta if state_dim == action_dim else 0.0)) / metres_per_unit
+    return out
+
+
 def _normaliser_step(preprocessor: Any) -> Any:
     from lerobot.processor.normalize_processor import NormalizerProcessorStep
 
@@ -339,6 +376,10 @@ def measure_state_gain(
     _check_dims(state_dims, states.shape[1], "state")
     _check_dims(action_dims, labels.shape[1], "action")
     frames = select_frames(states, near, radius, max_frames, seed)
+    action_names = _dim_names(meta.features, ACTION, action_dims, "action")
+    if _dim_names(meta.features, ACTION, (0, 1, 2), "action") == EEF_TARGET_NAMES:
+        labels = targets_to_deltas(labels, states, METRES_PER_ACTION_UNIT)
+        action_names = tuple(name.removeprefix("target_") for name in action_names)
     slopes, r2 = demonstration_slopes(states[frames], labels[frames], state_dims, action_dims)
 
     # The data checks above come first, so a bad selection fails before a large policy loads.
@@ -362,11 +403,16 @@ def measure_state_gain(
     first, executed = policy_gains(
         predict, batches(), state_dims, action_dims, delta, scale, executed_steps, seed
     )
+    if getattr(config, "action_space", "delta") == "eef_target":
+        metres = config.eef_target_metres_per_unit
+        first, executed = (
+            target_gains_to_delta_gains(g, state_dims, action_dims, delta, metres) for g in (first, executed)
+        )
     return StateGain(
         state_dims=tuple(state_dims),
         action_dims=tuple(action_dims),
         state_names=_dim_names(meta.features, OBS_STATE, state_dims, "state"),
-        action_names=_dim_names(meta.features, ACTION, action_dims, "action"),
+        action_names=action_names,
         delta=delta,
         n_frames=len(frames),
         demonstrations=slopes * delta,

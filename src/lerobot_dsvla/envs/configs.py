@@ -26,6 +26,7 @@ from typing import Any
 import gymnasium as gym
 from lerobot.envs.configs import EnvConfig, LiberoEnv
 
+from lerobot_dsvla.envs.eef_target import EefTargetActionWrapper, check_action_space
 from lerobot_dsvla.envs.perturbation import PERTURBATION_LEVELS, PerturbationProtocol
 
 # Policy-step horizons of the paper (and starVLA's LIBERO eval); LeRobot uses 280 for spatial.
@@ -81,6 +82,10 @@ class LiberoPerturbedEnvConfig(LiberoEnv):
         assets_dir: Folder with the LIBERO assets (else ``$LEROBOT_DSVLA_LIBERO_ASSETS``, else
             hf-libero's own Hub download).
         record_dir: Folder for per-episode records; None records nothing.
+        action_space: ``"delta"`` (LIBERO's own translation deltas) or ``"eef_target"``: action dims 0-2
+            are end-effector position targets in metres, converted to deltas at every step by
+            :class:`~lerobot_dsvla.envs.eef_target.EefTargetActionWrapper` (for policies trained on
+            data recorded or converted to that space).
     """
 
     perturb: str = "none"
@@ -95,9 +100,14 @@ class LiberoPerturbedEnvConfig(LiberoEnv):
     perturb_seed: int = 0
     assets_dir: str | None = None
     record_dir: str | None = None
+    action_space: str = "delta"
 
     def __post_init__(self) -> None:
         super().__post_init__()
+        try:
+            check_action_space(self.action_space, "--env.action_space")
+        except ValueError as err:
+            raise PerturbationConfigError(f"libero_perturbed: {err}") from None
         # Builds and validates the protocol now, so a bad level or value fails before any sim starts.
         protocol = self.protocol
         for suite in self.suites:
@@ -216,6 +226,7 @@ class LiberoPerturbedEnvConfig(LiberoEnv):
                         task_id=task_id,
                         level=self.perturb,
                         env_index=env_index,
+                        action_space=self.action_space,
                     )
                     for env_index, base_fn in enumerate(base_fns)
                 ]
@@ -239,6 +250,7 @@ def _make_wrapped_env(
     task_id: int,
     level: str,
     env_index: int,
+    action_space: str = "delta",
 ) -> gym.Env:
     """Create one LIBERO sub-env with its wrappers; runs in the worker process for async envs."""
     from lerobot_dsvla.envs.libero_setup import prepare_libero
@@ -256,4 +268,7 @@ def _make_wrapped_env(
         env = EpisodeRecorderWrapper(
             env, path, suite=suite, task_id=task_id, level=level, env_index=env_index, protocol=protocol
         )
+    if action_space == "eef_target":
+        # Outermost: the perturbation and the records see the deltas the controller executes.
+        env = EefTargetActionWrapper(env)
     return env

@@ -70,6 +70,7 @@ class QuickstartConfig:
     assets_dir: str | None = None
     seed: int = 1000
     policy_overrides: dict[str, Any] = field(default_factory=dict)
+    action_space: str = "delta"
 
     @property
     def stage_dirs(self) -> dict[str, Path]:
@@ -162,8 +163,9 @@ def subprocess_env(torch_threads: int = 1, assets_dir: str | None = None) -> dic
 
 def train_arguments(config: QuickstartConfig, backbone: Path, data: Path, train_dir: Path) -> list[str]:
     """``lerobot-train`` arguments of the quickstart's training stage."""
+    # The policy's action space follows the demonstrations' (its post-processor converts targets).
     return tiny_train_arguments(
-        {**TINY_CPU_POLICY, **config.policy_overrides},
+        {**TINY_CPU_POLICY, "action_space": config.action_space, **config.policy_overrides},
         backbone=backbone,
         data=data,
         repo_id="local/dsvla_quickstart",
@@ -321,6 +323,7 @@ def run_quickstart(config: QuickstartConfig) -> dict[str, float]:
                 action_noise_correlation=config.demo_noise_correlation,
                 # LIBERO's fixed initial states make a soft reset equivalent and skip rebuilding the scene.
                 hard_reset=False,
+                action_space=config.action_space,
             )
             if summary.n_saved == 0:
                 raise RuntimeError(
@@ -468,6 +471,16 @@ def build_parser() -> argparse.ArgumentParser:
             f"(default {','.join(defaults.demo_perturb) or 'none: no demonstration perturbed'})."
         ),
     )
+    parser.add_argument(
+        "--action-space",
+        default=defaults.action_space,
+        choices=["delta", "eef_target"],
+        help=(
+            "What the policy's actions are: LIBERO's translation deltas, or end-effector position targets "
+            f"converted to deltas at every step (lerobot-dsvla-record --action-space; default "
+            f"{defaults.action_space})."
+        ),
+    )
     parser.add_argument("--image-size", type=int, default=defaults.image_size, help="Camera resolution.")
     parser.add_argument("--train-steps", type=int, default=defaults.train_steps)
     parser.add_argument("--batch-size", type=int, default=defaults.batch_size)
@@ -549,6 +562,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         assets_dir=assets_dir,
         seed=args.seed,
         policy_overrides=overrides,
+        action_space=args.action_space,
     )
     start = time.perf_counter()
     try:

@@ -47,6 +47,12 @@ from typing import Any
 
 import numpy as np
 
+from lerobot_dsvla.envs.eef_target import (
+    EEF_TARGET_ACTION_NAMES,
+    TARGET_DIMS,
+    check_action_space,
+    delta_to_eef_target,
+)
 from lerobot_dsvla.envs.perturbation import PERTURBATION_LEVELS
 
 logger = logging.getLogger(__name__)
@@ -84,8 +90,15 @@ class RecordSummary:
     kept_failed: bool = False
 
 
-def dataset_features(image_size: int, use_videos: bool = False) -> dict[str, dict[str, Any]]:
-    """LeRobot feature spec of the recorded dataset (same keys as the public LIBERO datasets)."""
+def dataset_features(
+    image_size: int, use_videos: bool = False, action_space: str = "delta"
+) -> dict[str, dict[str, Any]]:
+    """LeRobot feature spec of the recorded dataset (same keys as the public LIBERO datasets).
+
+    ``action_space="eef_target"`` names action dims 0-2 ``target_x/y/z`` (see
+    :mod:`lerobot_dsvla.envs.eef_target`); the shapes are the same.
+    """
+    action_names = EEF_TARGET_ACTION_NAMES if action_space == "eef_target" else ACTION_NAMES
     image = {
         "dtype": "video" if use_videos else "image",
         "shape": (image_size, image_size, 3),
@@ -95,7 +108,7 @@ def dataset_features(image_size: int, use_videos: bool = False) -> dict[str, dic
         IMAGE_KEYS[0]: dict(image),
         IMAGE_KEYS[1]: dict(image),
         "observation.state": {"dtype": "float32", "shape": (8,), "names": list(STATE_NAMES)},
-        "action": {"dtype": "float32", "shape": (7,), "names": list(ACTION_NAMES)},
+        "action": {"dtype": "float32", "shape": (7,), "names": list(action_names)},
     }
 
 
@@ -196,6 +209,7 @@ def record_dataset(
     expert_share: float = 0.0,
     policy_overrides: dict[str, Any] | None = None,
     keep_failed: bool | None = None,
+    action_space: str = "delta",
 ) -> RecordSummary:
     """Record scripted-expert episodes of LIBERO tasks into a local LeRobotDataset.
 
@@ -237,6 +251,11 @@ def record_dataset(
         policy_overrides: Policy config fields replaced at loading (e.g. ``{"n_action_steps": 1}``).
         keep_failed: Also save the episodes that did not succeed. ``None`` (default): saved when a
             policy drives (its failures are where the labels matter most), dropped when the expert does.
+        action_space: ``"delta"`` records the expert's commands as LIBERO takes them; ``"eef_target"``
+            records dims 0-2 as the end-effector position each command aims at, in metres
+            (:func:`~lerobot_dsvla.envs.eef_target.delta_to_eef_target` of the frame's own state), for
+            policies trained with ``--policy.action_space=eef_target``. A driving ``policy_path`` acts
+            through its own post-processor, so it may use either space.
 
     Returns:
         A :class:`RecordSummary`. The dataset exists only when ``n_saved > 0``.
@@ -261,6 +280,7 @@ def record_dataset(
             f"action_noise_correlation must be in [0, 1) (0: fresh noise every step), got "
             f"{action_noise_correlation!r}."
         )
+    check_action_space(action_space)
     if episodes_per_task < 1:
         raise ValueError(f"episodes_per_task must be >= 1, got {episodes_per_task}.")
     if image_size < 8:
@@ -353,7 +373,11 @@ def record_dataset(
                         action = expert.act(raw_observation(base)).astype(np.float32)
                         processed = view.process(obs, instruction)
                         frame = view.frame(processed)
-                        frame["action"] = action  # the label is always the expert's command
+                        eef = frame["observation.state"][TARGET_DIMS]
+                        # The label is always the expert's command, in the dataset's action space.
+                        frame["action"] = (
+                            delta_to_eef_target(action, eef) if action_space == "eef_target" else action
+                        )
                         frames.append(frame)
                         if actor is not None:
                             # The policy is asked every step, so its action queue advances as in eval.
@@ -371,7 +395,7 @@ def record_dataset(
                             dataset = LeRobotDataset.create(
                                 repo_id=repo_id,
                                 fps=FPS,
-                                features=dataset_features(image_size, use_videos),
+                                features=dataset_features(image_size, use_videos, action_space),
                                 root=staging,
                                 robot_type="panda",
                                 use_videos=use_videos,
@@ -556,6 +580,15 @@ def build_parser() -> argparse.ArgumentParser:
         action="store_true",
         help="With --policy: save only the episodes that succeeded.",
     )
+    parser.add_argument(
+        "--action-space",
+        default="delta",
+        choices=["delta", "eef_target"],
+        help=(
+            "Action labels: LIBERO's translation deltas (default), or the end-effector position each "
+            "command aims at (eef_target; train DS-VLA on it with --policy.action_space=eef_target)."
+        ),
+    )
     return parser
 
 
@@ -610,6 +643,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             expert_share=args.expert_share,
             policy_overrides=parse_field_values(args.policy_override, "--policy-override") or None,
             keep_failed=False if args.successful_only else None,
+            action_space=args.action_space,
         )
     except (FileExistsError, FileNotFoundError, ValueError) as err:
         print(f"lerobot-dsvla-record: error: {err}", file=sys.stderr)

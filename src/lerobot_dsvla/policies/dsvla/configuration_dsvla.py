@@ -21,6 +21,10 @@ HEAD_TYPES = ("dendritic", "lif", "mlp")
 COMPUTE_DTYPES = ("float32", "bfloat16")
 STATE_UPDATES = ("overwrite", "integrate")
 ROUND_TARGETS = ("same", "consecutive")
+ACTION_SPACES = ("delta", "eef_target")
+# Dataset names of action dims 0-2 when they hold end-effector targets (lerobot-dsvla-record
+# --action-space eef_target writes them).
+EEF_TARGET_NAMES = ("target_x", "target_y", "target_z")
 # The five hidden states before the last one, one cross-attention block each (NeuroVLA's public
 # configuration: qformer_start_layer=-6, qformer_end_layer=-1).
 DEFAULT_VLM_LAYERS = (-6, -5, -4, -3, -2)
@@ -101,6 +105,17 @@ class DSVLAConfig(PreTrainedConfig):
         gripper_dim: Index of the binary gripper command in the action. None (the default) derives it
             from the features: the last dim of a 7-d action (LIBERO's x, y, z, roll, pitch, yaw,
             gripper), no gripper dim otherwise (e.g. an SO-100's 6 joint positions).
+        action_space: What action dims 0-2 of the training data are. ``"delta"`` (the paper): LIBERO's
+            translation commands. ``"eef_target"``: the end-effector position each command aims at, in
+            metres (data recorded with ``lerobot-dsvla-record --action-space eef_target``); the
+            post-processor turns predictions back into deltas from the current state, so a policy that
+            replays the demonstrations' waypoints corrects any drift of the arm by construction, and
+            the checkpoint runs in a plain LIBERO env. None (the default) follows the dataset: its
+            action names ``target_x, target_y, target_z`` mean ``"eef_target"``, anything else
+            ``"delta"``; an explicit value must agree with them.
+        eef_target_metres_per_unit: Controller-goal motion per translation action unit used by that
+            conversion (LIBERO's operational-space controller: 0.05 m).
+        action_feature_names: Names of the dataset's action dims; ``make_policy`` fills it in.
         record_dynamics_dir: Kept so that configs saved by lerobot-dsvla 0.1 load; must stay None. The
             head's dynamics are recorded by a hook the benchmark attaches
             (``lerobot-dsvla-benchmark --record-dynamics``; ``DSVLAPolicy.register_dynamics_hook``).
@@ -165,6 +180,9 @@ class DSVLAConfig(PreTrainedConfig):
     # Action post-processing.
     binarize_gripper: bool = True
     gripper_dim: int | None = None
+    action_space: str | None = None
+    eef_target_metres_per_unit: float = 0.05
+    action_feature_names: list[str] | None = None
 
     # Analysis: per-step head dynamics written during rollouts (None records nothing).
     record_dynamics_dir: str | None = None
@@ -218,6 +236,16 @@ class DSVLAConfig(PreTrainedConfig):
             raise ValueError(f"head_type must be one of {HEAD_TYPES}, got {self.head_type!r}.")
         if self.state_update not in STATE_UPDATES:
             raise ValueError(f"state_update must be one of {STATE_UPDATES}, got {self.state_update!r}.")
+        if self.action_space is not None and self.action_space not in ACTION_SPACES:
+            raise ValueError(
+                f"action_space must be one of {ACTION_SPACES} or None (follow the dataset's action names), "
+                f"got {self.action_space!r}."
+            )
+        self._check_state_update_fits_the_actions()
+        if not self.eef_target_metres_per_unit > 0:
+            raise ValueError(
+                f"eef_target_metres_per_unit must be > 0, got {self.eef_target_metres_per_unit}."
+            )
         if len(self.round_loss_weights) != self.n_rounds:
             raise ValueError(
                 f"round_loss_weights needs one weight per round: n_rounds={self.n_rounds} but "
@@ -327,12 +355,37 @@ class DSVLAConfig(PreTrainedConfig):
             raise ValueError(
                 f"DS-VLA needs an {ACTION!r} output feature; got {sorted(self.output_features)}."
             )
+        names = self.action_feature_names
+        targets = names is not None and tuple(names[:3]) == EEF_TARGET_NAMES
+        if self.action_space is None:  # follow the dataset
+            self.action_space = "eef_target" if targets else "delta"
+        elif names is not None and targets != (self.action_space == "eef_target"):
+            wanted = "eef_target" if targets else "delta"
+            raise ValueError(
+                f"The dataset's action dims are named {list(names[:3])} ("
+                + ("end-effector targets" if targets else "not end-effector targets")
+                + f") but policy.action_space={self.action_space!r}: train with "
+                f"--policy.action_space={wanted}, or leave it unset to follow the dataset."
+            )
+        self._check_state_update_fits_the_actions()
         action_dim = self.action_dim
+        if self.action_space == "eef_target" and (action_dim < 3 or self.state_dim < 3):
+            raise ValueError(
+                "action_space='eef_target' needs the end-effector position in action dims 0-2 and state "
+                f"dims 0-2; the action has {action_dim} dims and the state {self.state_dim}."
+            )
         if self.gripper_dim is not None and not 0 <= self.gripper_dim < action_dim:
             raise ValueError(
                 f"gripper_dim={self.gripper_dim} is outside the action's {action_dim} dims. Set "
                 "--policy.gripper_dim to the index of a binary gripper command, or leave it unset (None) "
                 "to derive it from the features."
+            )
+
+    def _check_state_update_fits_the_actions(self) -> None:
+        if self.action_space == "eef_target" and self.state_update == "integrate":
+            raise ValueError(
+                "state_update='integrate' adds the predicted actions to the state as deltas, which "
+                "action_space='eef_target' actions are not; use state_update='overwrite'."
             )
 
     @property
