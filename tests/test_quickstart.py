@@ -32,7 +32,15 @@ def test_quickstart_runs_end_to_end_and_resumes(tmp_path, libero_assets, capsys)
     assert [part["level"] for part in data_marker["parts"]] == ["none", "d1"]
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
-    assert LeRobotDataset("local/dsvla_quickstart", root=out / "data").meta.total_episodes == 2
+    meta = LeRobotDataset("local/dsvla_quickstart", root=out / "data").meta
+    assert meta.total_episodes == 2 and meta.features["action"]["names"][:3] == [
+        "target_x",
+        "target_y",
+        "target_z",
+    ]
+    checkpoint = out / "train" / "checkpoints" / "last" / "pretrained_model"
+    assert json.loads((checkpoint / "config.json").read_text())["action_space"] == "eef_target"
+    assert "dsvla_eef_target_to_delta" in (checkpoint / "policy_postprocessor.json").read_text()
     assert not (out / "data.part-d1").exists()
     summary = json.loads((out / "report" / "summary.json").read_text())
     assert set(summary) == {"dsvla_tiny", "scripted_expert", "comparisons", "protocols"}
@@ -89,11 +97,16 @@ def test_noise_correlation_and_train_workers_reach_their_stages(tmp_path, monkey
     with pytest.raises(RecorderCalledError):
         main(argv)
     assert seen["action_noise"] == 0.2 and seen["action_noise_correlation"] == 0.9
+    assert seen["action_space"] == "eef_target"  # the default: end-effector targets as actions
+    with pytest.raises(RecorderCalledError):
+        main([*argv, "--action-space", "delta"])
+    assert seen["action_space"] == "delta"
     config = QuickstartConfig(output_dir=tmp_path, train_workers=1)
     arguments = train_arguments(config, tmp_path / "backbone", tmp_path / "data", tmp_path / "train")
     assert "--num_workers=1" in arguments and "--num_workers=0" not in arguments
     default = train_arguments(QuickstartConfig(output_dir=tmp_path), tmp_path, tmp_path, tmp_path / "t")
-    assert "--num_workers=0" in default
+    assert "--num_workers=0" in default and "--policy.action_space=eef_target" in default
+    assert "--policy.temporal_ensemble_coeff=0.01" in default and "--policy.n_action_steps=1" in default
 
 
 def test_demo_parts_split_the_demos_over_disjoint_initial_states():
@@ -177,7 +190,7 @@ def test_demo_perturb_records_one_part_per_level_and_merges_them(tmp_path, monke
 def test_the_default_recipe_succeeds_clean(tmp_path, libero_assets):
     """The README's recipe at full size (20 demonstrations, 2000 steps, 10 held-out episodes), clean
     only and without the expert's row: the tiny DS-VLA must succeed at least once. About 25 min on
-    2 CPU cores; the README states the range it lands in (0-20 % over three seeds)."""
+    2 CPU cores; the README states the range it lands in over three seeds."""
     out = tmp_path / "quickstart"
     args = ["--output-dir", str(out), "--levels", "none", "--no-expert", "--assets-dir", str(libero_assets)]
     assert main(args) == 0

@@ -70,7 +70,7 @@ class QuickstartConfig:
     assets_dir: str | None = None
     seed: int = 1000
     policy_overrides: dict[str, Any] = field(default_factory=dict)
-    action_space: str = "delta"
+    action_space: str = "eef_target"
 
     @property
     def stage_dirs(self) -> dict[str, Path]:
