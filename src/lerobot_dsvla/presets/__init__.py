@@ -7,17 +7,17 @@ minutes on a CPU and act well at that size; ``benchmarks/RESULTS.md`` has the me
 - ``tbptt_steps=16``: gradients cross the round boundary. With the cut at 8 the final round cannot
   shape the neuron states it inherits, and its L1 stayed at 0.42 after 400 steps, against 0.15.
 - ``surrogate_slope=5``: a wider surrogate (L1 0.131 against 0.169 at 600 steps).
-- ``n_action_steps=1`` with ``temporal_ensemble_coeff=0.01`` (LeRobot ACT's temporal ensembling): it
-  predicts every step and executes the weighted mean of the eight chunks that cover the step. A
-  chunk's first action rests on one membrane sample (the readout's running mean restarts each
-  round) and is its least accurate, and with end-effector targets (below) the jumps between
-  successive chunks would become jerks of the arm; the mean over chunks smooths both.
+- ``n_action_steps=8``: it executes whole chunks (starVLA's LIBERO setting). The readout's running
+  mean restarts each round, so a chunk's first action rests on one membrane sample and is its
+  least accurate (L1 0.14 against 0.08-0.11 for positions 1-7); re-planning every step executes
+  only that one.
 - ``vlm_layers=[-1]``: the tiny backbone has two decoder layers, so no ``hidden_states[-6:-1]``.
 
-The quickstart also records its demonstrations with end-effector targets as actions
-(``action_space="eef_target"``, which the policy follows from the dataset's action names): a policy
-of this size learns the mean path but not the expert's feedback from the state, and replaying
-waypoints corrects its drift where replaying deltas accumulates it.
+``lerobot-dsvla-quickstart --action-space eef_target`` records its demonstrations with end-effector
+targets as actions (which the policy follows from the dataset's action names) and executes them with
+``n_action_steps=1, temporal_ensemble_coeff=0.01``: a policy of this size learns the mean path but not
+the expert's feedback from the state, and replaying waypoints corrects its drift where replaying
+deltas accumulates it.
 """
 
 import json

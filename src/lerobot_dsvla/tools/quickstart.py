@@ -44,6 +44,10 @@ TINY_CPU_POLICY: dict[str, Any] = tiny_cpu_policy()
 
 DONE_MARKER = ".complete.json"
 
+# How a policy trained on end-effector targets executes them: every step, the temporal ensemble of
+# the chunks that cover it (LeRobot ACT's coefficient).
+EEF_TARGET_EXECUTION: dict[str, Any] = {"n_action_steps": 1, "temporal_ensemble_coeff": 0.01}
+
 
 @dataclass
 class QuickstartConfig:
@@ -70,7 +74,7 @@ class QuickstartConfig:
     assets_dir: str | None = None
     seed: int = 1000
     policy_overrides: dict[str, Any] = field(default_factory=dict)
-    action_space: str = "eef_target"
+    action_space: str = "delta"
 
     @property
     def stage_dirs(self) -> dict[str, Path]:
@@ -164,8 +168,13 @@ def subprocess_env(torch_threads: int = 1, assets_dir: str | None = None) -> dic
 def train_arguments(config: QuickstartConfig, backbone: Path, data: Path, train_dir: Path) -> list[str]:
     """``lerobot-train`` arguments of the quickstart's training stage."""
     # The policy's action space follows the demonstrations' (its post-processor converts targets).
+    policy: dict[str, Any] = {**TINY_CPU_POLICY, "action_space": config.action_space}
+    if config.action_space == "eef_target":
+        # Consecutive chunks name slightly different waypoints, a jerk of the arm; ACT's temporal
+        # ensemble averages them (RESULTS.md: 0 of 3 episodes without it, 55-80 % with it).
+        policy.update(EEF_TARGET_EXECUTION)
     return tiny_train_arguments(
-        {**TINY_CPU_POLICY, "action_space": config.action_space, **config.policy_overrides},
+        {**policy, **config.policy_overrides},
         backbone=backbone,
         data=data,
         repo_id="local/dsvla_quickstart",
@@ -477,8 +486,8 @@ def build_parser() -> argparse.ArgumentParser:
         choices=["delta", "eef_target"],
         help=(
             "What the policy's actions are: LIBERO's translation deltas, or end-effector position targets "
-            f"converted to deltas at every step (lerobot-dsvla-record --action-space; default "
-            f"{defaults.action_space})."
+            "converted to deltas at every step and executed as the temporal ensemble of the chunks "
+            f"(lerobot-dsvla-record --action-space; default {defaults.action_space})."
         ),
     )
     parser.add_argument("--image-size", type=int, default=defaults.image_size, help="Camera resolution.")
