@@ -151,13 +151,13 @@ def test_cli_errors_say_what_to_change(trained, tmp_path, capsys):
 
 
 def test_target_gains_read_as_the_deltas_the_post_processor_executes():
-    from lerobot_dsvla.analysis.state_gain import target_gains_to_delta_gains, targets_to_deltas
-    from lerobot_dsvla.envs.eef_target import delta_to_eef_target
+    from lerobot_dsvla.analysis.state_gain import target_gains_to_delta_gains
+    from lerobot_dsvla.envs.eef_target import delta_to_eef_target, eef_target_to_delta
 
     rng = np.random.default_rng(1)
     states, deltas = rng.normal(size=(50, 8)), rng.uniform(-1, 1, size=(50, 7))
     np.testing.assert_allclose(
-        targets_to_deltas(delta_to_eef_target(deltas, states[:, :3]), states, 0.05), deltas
+        eef_target_to_delta(delta_to_eef_target(deltas, states[:, :3]), states[:, :3], 0.05, None), deltas
     )
     # A policy that always names one target (gain 0) servoes: -0.2 units per cm on the diagonal.
     # One that names "1 cm ahead of wherever the arm is" (gain 1 cm per cm) replays: no feedback.

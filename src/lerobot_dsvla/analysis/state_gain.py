@@ -44,6 +44,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
+from lerobot_dsvla.envs.eef_target import eef_target_to_delta
 from lerobot_dsvla.envs.perturbation import METRES_PER_ACTION_UNIT
 from lerobot_dsvla.policies.dsvla.configuration_dsvla import EEF_TARGET_NAMES
 
@@ -283,13 +284,6 @@ def _check_dims(dims: Sequence[int], size: int, what: str) -> None:
         raise StateGainError(f"--{what}-dims {bad} out of range: the {what} has {size} dims (0..{size - 1}).")
 
 
-def targets_to_deltas(labels: np.ndarray, states: np.ndarray, metres_per_unit: float) -> np.ndarray:
-    """End-effector target labels -> the delta commands they stand for (dims 0-2; copies the rest)."""
-    out = np.array(labels, dtype=float)
-    out[:, :3] = (out[:, :3] - states[:, :3]) / metres_per_unit
-    return out
-
-
 def target_gains_to_delta_gains(
     gains: np.ndarray,
     state_dims: Sequence[int],
@@ -378,7 +372,7 @@ def measure_state_gain(
     frames = select_frames(states, near, radius, max_frames, seed)
     action_names = _dim_names(meta.features, ACTION, action_dims, "action")
     if _dim_names(meta.features, ACTION, (0, 1, 2), "action") == EEF_TARGET_NAMES:
-        labels = targets_to_deltas(labels, states, METRES_PER_ACTION_UNIT)
+        labels = eef_target_to_delta(labels, states[:, :3], METRES_PER_ACTION_UNIT, max_delta=None)
         action_names = tuple(name.removeprefix("target_") for name in action_names)
     slopes, r2 = demonstration_slopes(states[frames], labels[frames], state_dims, action_dims)
 

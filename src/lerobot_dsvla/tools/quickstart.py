@@ -33,6 +33,7 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
+from lerobot_dsvla.envs.eef_target import ACTION_SPACES
 from lerobot_dsvla.envs.perturbation import DEFAULT_LEVELS, PERTURBATION_LEVELS
 from lerobot_dsvla.presets import tiny_cpu_policy
 
@@ -483,7 +484,7 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument(
         "--action-space",
         default=defaults.action_space,
-        choices=["delta", "eef_target"],
+        choices=list(ACTION_SPACES),
         help=(
             "What the policy's actions are: LIBERO's translation deltas, or end-effector position targets "
             "converted to deltas at every step and executed as the temporal ensemble of the chunks "

@@ -48,6 +48,7 @@ from typing import Any
 import numpy as np
 
 from lerobot_dsvla.envs.eef_target import (
+    ACTION_SPACES,
     EEF_TARGET_ACTION_NAMES,
     TARGET_DIMS,
     check_action_space,
@@ -583,7 +584,7 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument(
         "--action-space",
         default="delta",
-        choices=["delta", "eef_target"],
+        choices=list(ACTION_SPACES),
         help=(
             "Action labels: LIBERO's translation deltas (default), or the end-effector position each "
             "command aims at (eef_target; train DS-VLA on it with --policy.action_space=eef_target)."
