@@ -9,7 +9,8 @@ from typing import Any
 import numpy as np
 import pytest
 
-from lerobot_dsvla.experts import SUPPORTED_TASKS, ScriptedExpert, raw_env_of, supports
+from lerobot_dsvla.experts import SUPPORTED_TASKS, ExpertParams, ScriptedExpert, raw_env_of, supports
+from lerobot_dsvla.experts.pick_place import Phase
 
 SETTLE_STEPS = 10  # LeRobot's LiberoEnv no-ops after each reset
 
@@ -96,3 +97,42 @@ def test_expert_solves_libero_object_task0(libero_assets: Path) -> None:
 def test_expert_solves_supported_tasks(libero_assets: Path, suite: str, task_id: int) -> None:
     lengths = _run_episodes(suite, task_id, list(range(5)), max_steps=520)
     assert sum(n is not None for n in lengths) >= 4, lengths
+
+
+@pytest.mark.libero
+def test_expert_with_a_lead_aims_below_the_grasp_point_and_closes_as_it_passes(libero_assets: Path) -> None:
+    lead = 0.02
+    env, states = _physics_env("libero_object", 0)
+    try:
+        env.reset()
+        obs = env.set_init_state(states[0])
+        for _ in range(SETTLE_STEPS):
+            obs, *_ = env.step([0, 0, 0, 0, 0, 0, -1])
+        expert = ScriptedExpert.from_env(env, ExpertParams(lead=lead))
+        params = expert.params
+        aims: list[float] = []
+        closed_at, success, lowest = None, False, np.inf
+        for _ in range(400):
+            phase, eef = expert.phase, np.asarray(obs["robot0_eef_pos"], dtype=float)
+            action = expert.act(obs)
+            grasp = expert.grasp_point(obs)
+            if phase is Phase.DESCEND and expert.phase is Phase.DESCEND:
+                to_aim = grasp - np.array([0.0, 0.0, lead]) - eef
+                command = params.action_scale * action[:3]
+                aims.append(command @ to_aim / (np.linalg.norm(command) * np.linalg.norm(to_aim)))
+                lowest = min(lowest, (eef + command)[2] - grasp[2])
+            if phase is Phase.DESCEND and expert.phase is Phase.CLOSE:
+                closed_at = eef - grasp
+            obs, *_ = env.step(action)
+            if env.check_success():
+                success = True
+                break
+    finally:
+        env.close()
+    assert success
+    # Every descending command points at the aim point below the grasp point.
+    assert len(aims) > 2 and min(aims) > 0.999, aims
+    assert lowest < -lead / 2, f"the descent never commanded a goal below the grasp point ({lowest:+.4f} m)"
+    # Closed once level with the grasp point (or below it), not short of it.
+    assert closed_at is not None and closed_at[2] < params.tol_fine, closed_at
+    assert np.linalg.norm(closed_at[:2]) < params.tol_fine

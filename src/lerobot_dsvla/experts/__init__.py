@@ -3,10 +3,11 @@ the benchmark its reference row."""
 
 from lerobot_dsvla.experts.pick_place import (
     SUPPORTED_TASKS,
+    ExpertParams,
     ScriptedExpert,
     raw_env_of,
     raw_observation,
     supports,
 )
 
-__all__ = ["SUPPORTED_TASKS", "ScriptedExpert", "raw_env_of", "raw_observation", "supports"]
+__all__ = ["SUPPORTED_TASKS", "ExpertParams", "ScriptedExpert", "raw_env_of", "raw_observation", "supports"]

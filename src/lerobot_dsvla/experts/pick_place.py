@@ -168,6 +168,11 @@ class ExpertParams:
     drop_dist: float = 0.10  # a carried object this far from its grasp offset was dropped (bowls swing)
     corridor: float = 0.12  # objects within this xy distance of the carry path must be cleared
     retreat_height: float = 0.08
+    # Aim this far below the grasp and release points while descending and lowering, and close or
+    # open once the end effector reaches or passes them. 0 aims at the points themselves. With a lead,
+    # a policy that learned the points a few millimetres off still drives through them instead of
+    # settling just short, where the gripper's trigger never comes.
+    lead: float = 0.0
 
 
 @dataclass
@@ -243,6 +248,11 @@ class ScriptedExpert:
     def phase(self) -> Phase:
         """The current phase (``Phase.DONE`` once every subgoal has been placed)."""
         return self._phase
+
+    def grasp_point(self, raw_obs: dict[str, np.ndarray]) -> np.ndarray:
+        """Where the end effector closes on the current subgoal's object, in world metres."""
+        obj = self.subgoals[min(self._index, len(self.subgoals) - 1)].obj
+        return np.asarray(raw_obs[f"{obj}_pos"], dtype=float) + self._grasp_rel
 
     @property
     def done(self) -> bool:
@@ -376,6 +386,13 @@ class ScriptedExpert:
             delta *= cap / norm
         return delta
 
+    def _reached(self, eef: np.ndarray, point: np.ndarray, tol: float) -> bool:
+        """Whether the end effector is within ``tol`` of ``point``, or, with a lead, level with it
+        or below it within ``tol`` horizontally."""
+        if np.linalg.norm(point - eef) < tol:
+            return True
+        return self.params.lead > 0 and eef[2] < point[2] + tol and np.linalg.norm(point[:2] - eef[:2]) < tol
+
     def _next(self, phase: Phase) -> None:
         self._phase = phase
         self._phase_steps = 0
@@ -413,7 +430,7 @@ class ScriptedExpert:
         obj_pos = np.asarray(raw_obs[f"{subgoal.obj}_pos"], dtype=float)
 
         if phase in (Phase.ABOVE_OBJECT, Phase.DESCEND):
-            grasp = obj_pos + self._grasp_rel
+            grasp = self.grasp_point(raw_obs)
             if phase is Phase.ABOVE_OBJECT:
                 goal = grasp + np.array([0.0, 0.0, p.hover_height])
                 translation = self._move(eef, goal, p.max_action)
@@ -424,8 +441,8 @@ class ScriptedExpert:
                 ):
                     self._next(Phase.DESCEND)
             else:
-                translation = self._move(eef, grasp, p.max_action_fine)
-                if np.linalg.norm(grasp - eef) < p.tol_fine or timed_out or stalled:
+                translation = self._move(eef, grasp - np.array([0.0, 0.0, p.lead]), p.max_action_fine)
+                if self._reached(eef, grasp, p.tol_fine) or timed_out or stalled:
                     self._next(Phase.CLOSE)
         elif phase is Phase.CLOSE:
             gripper = 1.0
@@ -466,8 +483,8 @@ class ScriptedExpert:
                 goal[2] = target_top + p.place_clearance + bottom_below_eef
                 if subgoal.relation == "in":
                     goal[2] = min(goal[2], carry_z)
-                translation = self._move(eef, goal, p.max_action_fine)
-                if np.linalg.norm(goal - eef) < p.tol_coarse or timed_out or stalled:
+                translation = self._move(eef, goal - np.array([0.0, 0.0, p.lead]), p.max_action_fine)
+                if self._reached(eef, goal, p.tol_coarse) or timed_out or stalled:
                     self._next(Phase.OPEN)
         elif phase is Phase.OPEN:
             gripper = -1.0

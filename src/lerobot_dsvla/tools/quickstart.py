@@ -61,6 +61,7 @@ class QuickstartConfig:
     demo_noise: float = 0.3
     demo_noise_correlation: float = 0.0
     demo_perturb: list[str] = field(default_factory=lambda: ["d1", "d2"])
+    demo_lead: float = 0.0
     image_size: int = 64
     train_steps: int = 2000
     batch_size: int = 16
@@ -334,6 +335,7 @@ def run_quickstart(config: QuickstartConfig) -> dict[str, float]:
                 # LIBERO's fixed initial states make a soft reset equivalent and skip rebuilding the scene.
                 hard_reset=False,
                 action_space=config.action_space,
+                expert_lead=config.demo_lead,
             )
             if summary.n_saved == 0:
                 raise RuntimeError(
@@ -482,6 +484,15 @@ def build_parser() -> argparse.ArgumentParser:
         ),
     )
     parser.add_argument(
+        "--demo-lead",
+        type=float,
+        default=defaults.demo_lead,
+        help=(
+            "Metres the expert aims below its grasp and release points, closing or opening as it passes "
+            f"them (lerobot-dsvla-record --expert-lead; default {defaults.demo_lead})."
+        ),
+    )
+    parser.add_argument(
         "--action-space",
         default=defaults.action_space,
         choices=list(ACTION_SPACES),
@@ -558,6 +569,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         demo_noise=args.demo_noise,
         demo_noise_correlation=args.demo_noise_correlation,
         demo_perturb=comma_list(args.demo_perturb),
+        demo_lead=args.demo_lead,
         image_size=args.image_size,
         train_steps=args.train_steps,
         batch_size=args.batch_size,

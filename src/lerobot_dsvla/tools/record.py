@@ -211,6 +211,7 @@ def record_dataset(
     policy_overrides: dict[str, Any] | None = None,
     keep_failed: bool | None = None,
     action_space: str = "delta",
+    expert_lead: float = 0.0,
 ) -> RecordSummary:
     """Record scripted-expert episodes of LIBERO tasks into a local LeRobotDataset.
 
@@ -257,6 +258,9 @@ def record_dataset(
             (:func:`~lerobot_dsvla.envs.eef_target.delta_to_eef_target` of the frame's own state), for
             policies trained with ``--policy.action_space=eef_target``. A driving ``policy_path`` acts
             through its own post-processor, so it may use either space.
+        expert_lead: Metres the expert aims below its grasp and release points while descending and
+            lowering (:class:`~lerobot_dsvla.experts.pick_place.ExpertParams` ``lead``); it closes or
+            opens once it reaches or passes them. 0 aims at the points.
 
     Returns:
         A :class:`RecordSummary`. The dataset exists only when ``n_saved > 0``.
@@ -282,6 +286,8 @@ def record_dataset(
             f"{action_noise_correlation!r}."
         )
     check_action_space(action_space)
+    if not np.isfinite(expert_lead) or not 0 <= expert_lead <= 0.05:
+        raise ValueError(f"expert_lead must be in [0, 0.05] metres, got {expert_lead!r}.")
     if episodes_per_task < 1:
         raise ValueError(f"episodes_per_task must be >= 1, got {episodes_per_task}.")
     if image_size < 8:
@@ -315,7 +321,7 @@ def record_dataset(
     from tqdm.auto import tqdm
 
     from lerobot_dsvla.envs.configs import LiberoPerturbedEnvConfig
-    from lerobot_dsvla.experts import ScriptedExpert, raw_observation
+    from lerobot_dsvla.experts import ExpertParams, ScriptedExpert, raw_observation
 
     t0 = time.perf_counter()
     suite_obj = _get_suite(suite)
@@ -365,7 +371,7 @@ def record_dataset(
                     obs, _ = env.reset(seed=seed + episode_counter)
                     share_rng = np.random.default_rng([seed, episode_counter])
                     episode_counter += 1
-                    expert = ScriptedExpert.from_env(base)
+                    expert = ScriptedExpert.from_env(base, ExpertParams(lead=expert_lead))
                     if actor is not None:
                         actor.reset()
                     frames: list[dict[str, Any]] = []
@@ -590,6 +596,15 @@ def build_parser() -> argparse.ArgumentParser:
             "command aims at (eef_target; train DS-VLA on it with --policy.action_space=eef_target)."
         ),
     )
+    parser.add_argument(
+        "--expert-lead",
+        type=float,
+        default=0.0,
+        help=(
+            "Metres the expert aims below its grasp and release points while descending and lowering; "
+            "it closes or opens once it reaches or passes them (default 0: aim at the points)."
+        ),
+    )
     return parser
 
 
@@ -645,6 +660,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             policy_overrides=parse_field_values(args.policy_override, "--policy-override") or None,
             keep_failed=False if args.successful_only else None,
             action_space=args.action_space,
+            expert_lead=args.expert_lead,
         )
     except (FileExistsError, FileNotFoundError, ValueError) as err:
         print(f"lerobot-dsvla-record: error: {err}", file=sys.stderr)
