@@ -94,6 +94,7 @@ def test_noise_correlation_and_train_workers_reach_their_stages(tmp_path, monkey
 
     monkeypatch.setattr(record, "record_dataset", fake_record)
     argv = ["--output-dir", str(tmp_path / "qs"), "--demo-noise", "0.2", "--demo-noise-correlation", "0.9"]
+    argv += ["--eval-jobs", "1"]  # parts recorded in this process, where the fake recorder is
     with pytest.raises(RecorderCalledError):
         main(argv)
     assert seen["action_noise"] == 0.2 and seen["action_noise_correlation"] == 0.9
@@ -174,6 +175,7 @@ def test_demo_perturb_records_one_part_per_level_and_merges_them(tmp_path, monke
     monkeypatch.setattr(tiny_backbone, "write_tiny_backbone", lambda folder: None)
     out = tmp_path / "qs"
     argv = ["--output-dir", str(out), "--demos", "5", "--eval-episodes", "3", "--demo-perturb", "d2,d1"]
+    argv += ["--eval-jobs", "1"]  # parts recorded in this process, where the fake recorder is
     with pytest.raises(StopAfterMergeError):
         main(argv)
     assert [(c["perturb"], c["start_init_state"], c["episodes_per_task"]) for c in calls] == [
@@ -204,3 +206,44 @@ def test_the_default_recipe_succeeds_clean(tmp_path, libero_assets):
     cell = json.loads((out / "report" / "summary.json").read_text())["dsvla_tiny"]["none"]["libero_object"]
     assert cell["n_episodes"] == 10
     assert cell["success_rate"] > 0.0, "the tiny DS-VLA failed every clean episode of the default recipe"
+
+
+@pytest.mark.libero
+def test_parts_recorded_at_once_equal_parts_recorded_in_turn(tmp_path, libero_assets):
+    """Two worker processes record exactly the frames one process records, and keep the order."""
+    import numpy as np
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    from lerobot_dsvla.tools.quickstart import record_parts
+
+    def requests(folder: Path) -> list[dict]:
+        common = {
+            "suite": "libero_object",
+            "task_ids": [0],
+            "episodes_per_task": 1,
+            "image_size": 32,
+            "assets_dir": str(libero_assets),
+            "max_steps": 24,
+            "keep_failed": True,
+            "hard_reset": False,
+            "action_noise": 0.3,
+            "progress": False,
+        }
+        return [
+            {**common, "output_dir": folder / "a", "start_init_state": 3, "seed": 5},
+            {**common, "output_dir": folder / "b", "start_init_state": 4, "seed": 6, "perturb": "d1"},
+        ]
+
+    in_turn = record_parts(requests(tmp_path / "one"), jobs=1, torch_threads=1)
+    at_once = record_parts(requests(tmp_path / "two"), jobs=2, torch_threads=1)
+    assert [s.root for s in at_once] == [tmp_path / "two" / "a", tmp_path / "two" / "b"]
+    for first, second in zip(in_turn, at_once, strict=True):
+        assert first.n_saved == second.n_saved == 1
+        one = LeRobotDataset("local/dsvla_libero_expert", root=first.root)
+        two = LeRobotDataset("local/dsvla_libero_expert", root=second.root)
+        assert len(one) == len(two) == 24
+        for key in ("action", "observation.state", "observation.images.image"):
+            np.testing.assert_array_equal(
+                np.stack([one[i][key].numpy() for i in range(len(one))]),
+                np.stack([two[i][key].numpy() for i in range(len(two))]),
+            )

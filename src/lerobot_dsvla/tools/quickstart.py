@@ -274,6 +274,47 @@ def console_script(name: str) -> str:
     return str(candidate) if candidate.exists() else name
 
 
+def _record_part(request: dict[str, Any], torch_threads: int) -> Any:
+    """Record one share of the demonstrations (runs in a worker process when parts run at once)."""
+    import torch
+
+    from lerobot_dsvla.tools.record import record_dataset
+
+    torch.set_num_threads(torch_threads)
+    summary = record_dataset(**request)
+    print(
+        f"[data] {request.get('perturb', 'none')}: {summary.n_saved} saved, {summary.n_failed} failed "
+        f"({summary.wall_time_s:.0f} s)",
+        flush=True,
+    )
+    return summary
+
+
+def record_parts(requests: Sequence[dict[str, Any]], jobs: int, torch_threads: int) -> list[Any]:
+    """Record the demonstration parts, ``jobs`` at once, and return their summaries in order.
+
+    Each part has its own initial states and seeds, so the data are the same however many run at once;
+    on a CPU the simulator's rendering is the cost, and one process keeps one core busy.
+
+    Args:
+        requests: ``record_dataset`` keyword arguments, one dict per part.
+        jobs: Parts recorded at once (1: in this process, in order).
+        torch_threads: Torch threads of each worker.
+
+    Returns:
+        One ``RecordSummary`` per request, in the order given.
+    """
+    if jobs <= 1 or len(requests) <= 1:
+        return [_record_part(request, torch_threads) for request in requests]
+    import multiprocessing
+    from concurrent.futures import ProcessPoolExecutor
+
+    # spawn, not fork: the parent may hold MuJoCo/EGL state that a forked child must not share.
+    with ProcessPoolExecutor(max_workers=jobs, mp_context=multiprocessing.get_context("spawn")) as pool:
+        futures = [pool.submit(_record_part, request, torch_threads) for request in requests]
+        return [future.result() for future in futures]
+
+
 def run_quickstart(config: QuickstartConfig) -> dict[str, float]:
     """Run (or resume) every stage.
 
@@ -281,7 +322,7 @@ def run_quickstart(config: QuickstartConfig) -> dict[str, float]:
         Wall time in seconds of each stage run now (skipped stages are absent).
     """
     from lerobot_dsvla.benchmark.run import BenchmarkConfig, PolicySpec, run_benchmark
-    from lerobot_dsvla.tools.record import merge_datasets_into, record_dataset
+    from lerobot_dsvla.tools.record import merge_datasets_into
     from lerobot_dsvla.tools.tiny_backbone import write_tiny_backbone
 
     dirs = config.stage_dirs
@@ -313,30 +354,37 @@ def run_quickstart(config: QuickstartConfig) -> dict[str, float]:
         if data.exists():
             shutil.rmtree(data)
         part_dirs = [data] + [data.with_name(f"{data.name}.part-{part.level}") for part in parts[1:]]
-        saved = failed = 0
-        for part, folder in zip(parts, part_dirs, strict=True):
+        for folder in part_dirs:
             if folder.exists():
                 shutil.rmtree(folder)
+        jobs = max(1, min(config.eval_jobs, len(parts)))
+        requests = [
             # Demonstrations come from initial states after the ones the evaluation uses (0..n-1);
             # episode i of the whole recording resets with seed + 10_000 + i whatever its part.
-            summary = record_dataset(
-                config.suite,
-                [config.task_id],
-                folder,
-                episodes_per_task=part.count,
-                start_init_state=config.eval_episodes + part.first_state,
-                image_size=config.image_size,
-                repo_id="local/dsvla_quickstart",
-                assets_dir=config.assets_dir,
-                seed=config.seed + 10_000 + part.first_state,
-                perturb=part.level,
-                action_noise=config.demo_noise,
-                action_noise_correlation=config.demo_noise_correlation,
+            {
+                "suite": config.suite,
+                "task_ids": [config.task_id],
+                "output_dir": folder,
+                "episodes_per_task": part.count,
+                "start_init_state": config.eval_episodes + part.first_state,
+                "image_size": config.image_size,
+                "repo_id": "local/dsvla_quickstart",
+                "assets_dir": config.assets_dir,
+                "seed": config.seed + 10_000 + part.first_state,
+                "perturb": part.level,
+                "action_noise": config.demo_noise,
+                "action_noise_correlation": config.demo_noise_correlation,
                 # LIBERO's fixed initial states make a soft reset equivalent and skip rebuilding the scene.
-                hard_reset=False,
-                action_space=config.action_space,
-                expert_lead=config.demo_lead,
-            )
+                "hard_reset": False,
+                "action_space": config.action_space,
+                "expert_lead": config.demo_lead,
+                "progress": jobs == 1,
+            }
+            for part, folder in zip(parts, part_dirs, strict=True)
+        ]
+        summaries = record_parts(requests, jobs, config.torch_threads)
+        saved = failed = 0
+        for part, summary in zip(parts, summaries, strict=True):
             if summary.n_saved == 0:
                 raise RuntimeError(
                     f"no {part.level} demonstration succeeded ({summary.n_failed} expert episodes failed); "
@@ -528,7 +576,10 @@ def build_parser() -> argparse.ArgumentParser:
         "--eval-jobs",
         type=int,
         default=defaults.eval_jobs,
-        help=f"Benchmark cells evaluated at once (default {defaults.eval_jobs}: up to 2 CPU cores).",
+        help=(
+            f"Demonstration parts recorded, and benchmark cells evaluated, at once (default "
+            f"{defaults.eval_jobs}: up to 2 CPU cores)."
+        ),
     )
     parser.add_argument("--assets-dir", default=None, help="Local LIBERO assets folder.")
     parser.add_argument("--seed", type=int, default=defaults.seed)
