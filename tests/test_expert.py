@@ -100,7 +100,9 @@ def test_expert_solves_supported_tasks(libero_assets: Path, suite: str, task_id:
 
 
 @pytest.mark.libero
-def test_expert_with_a_lead_aims_below_the_grasp_point_and_closes_as_it_passes(libero_assets: Path) -> None:
+def test_expert_with_leads_aims_below_its_grasp_and_release_points_and_acts_as_it_passes(
+    libero_assets: Path,
+) -> None:
     lead = 0.02
     env, states = _physics_env("libero_object", 0)
     try:
@@ -108,10 +110,12 @@ def test_expert_with_a_lead_aims_below_the_grasp_point_and_closes_as_it_passes(l
         obs = env.set_init_state(states[0])
         for _ in range(SETTLE_STEPS):
             obs, *_ = env.step([0, 0, 0, 0, 0, 0, -1])
-        expert = ScriptedExpert.from_env(env, ExpertParams(lead=lead))
+        expert = ScriptedExpert.from_env(env, ExpertParams(grasp_lead=lead, release_lead=lead))
         params = expert.params
         aims: list[float] = []
         closed_at, success, lowest = None, False, np.inf
+        lowering_goals: list[float] = []
+        opened_z = None
         for _ in range(400):
             phase, eef = expert.phase, np.asarray(obs["robot0_eef_pos"], dtype=float)
             action = expert.act(obs)
@@ -123,6 +127,10 @@ def test_expert_with_a_lead_aims_below_the_grasp_point_and_closes_as_it_passes(l
                 lowest = min(lowest, (eef + command)[2] - grasp[2])
             if phase is Phase.DESCEND and expert.phase is Phase.CLOSE:
                 closed_at = eef - grasp
+            if phase is Phase.LOWER:
+                lowering_goals.append(eef[2] + params.action_scale * action[2])
+                if expert.phase is Phase.OPEN:
+                    opened_z = eef[2]
             obs, *_ = env.step(action)
             if env.check_success():
                 success = True
@@ -136,3 +144,7 @@ def test_expert_with_a_lead_aims_below_the_grasp_point_and_closes_as_it_passes(l
     # Closed once level with the grasp point (or below it), not short of it.
     assert closed_at is not None and closed_at[2] < params.tol_fine, closed_at
     assert np.linalg.norm(closed_at[:2]) < params.tol_fine
+    # Lowering aims below the release point: its goals reach well below where the gripper opened
+    # (without a lead they stay above the release point, at most tol_coarse below the opening height).
+    assert opened_z is not None and lowering_goals
+    assert opened_z - min(lowering_goals) > params.tol_coarse + 0.003, (opened_z, min(lowering_goals))

@@ -100,8 +100,9 @@ def test_noise_correlation_and_train_workers_reach_their_stages(tmp_path, monkey
     assert seen["action_noise"] == 0.2 and seen["action_noise_correlation"] == 0.9
     assert seen["action_space"] == "delta"  # the default: LIBERO's own deltas
     with pytest.raises(RecorderCalledError):
-        main([*argv, "--action-space", "eef_target", "--demo-lead", "0.02"])
-    assert seen["action_space"] == "eef_target" and seen["expert_lead"] == 0.02
+        main([*argv, "--action-space", "eef_target", "--demo-release-lead", "0.02"])
+    assert seen["action_space"] == "eef_target"
+    assert seen["expert_params"].release_lead == 0.02 and seen["expert_params"].grasp_lead == 0.0
     config = QuickstartConfig(output_dir=tmp_path, train_workers=1)
     arguments = train_arguments(config, tmp_path / "backbone", tmp_path / "data", tmp_path / "train")
     assert "--num_workers=1" in arguments and "--num_workers=0" not in arguments

@@ -311,8 +311,8 @@ def test_noise_correlation_must_be_below_one(tmp_path: Path, capsys: pytest.Capt
     assert main([*argv, "--action-noise", "0.3", "--action-noise-correlation", "1"]) == 2
     assert "action_noise_correlation must be in [0, 1)" in capsys.readouterr().err
     assert not (tmp_path / "ds").exists()
-    assert main([*argv, "--expert-lead", "0.2"]) == 2
-    assert "expert_lead must be in [0, 0.05] metres, got 0.2" in capsys.readouterr().err
+    assert main([*argv, "--expert-release-lead", "0.2"]) == 2
+    assert "the expert's release_lead must be in [0, 0.05] metres, got 0.2" in capsys.readouterr().err
     assert not (tmp_path / "ds").exists()
 
 

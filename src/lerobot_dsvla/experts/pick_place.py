@@ -168,11 +168,13 @@ class ExpertParams:
     drop_dist: float = 0.10  # a carried object this far from its grasp offset was dropped (bowls swing)
     corridor: float = 0.12  # objects within this xy distance of the carry path must be cleared
     retreat_height: float = 0.08
-    # Aim this far below the grasp and release points while descending and lowering, and close or
-    # open once the end effector reaches or passes them. 0 aims at the points themselves. With a lead,
-    # a policy that learned the points a few millimetres off still drives through them instead of
-    # settling just short, where the gripper's trigger never comes.
-    lead: float = 0.0
+    # Aim this far below the grasp point while descending (grasp_lead) and below the release point
+    # while lowering (release_lead), and close or open once the end effector reaches or passes the
+    # point. 0 aims at the points themselves. With a lead, a policy that learned a point a few
+    # millimetres high still drives through it instead of settling just short, where the gripper's
+    # trigger never comes.
+    grasp_lead: float = 0.0
+    release_lead: float = 0.0
 
 
 @dataclass
@@ -386,12 +388,12 @@ class ScriptedExpert:
             delta *= cap / norm
         return delta
 
-    def _reached(self, eef: np.ndarray, point: np.ndarray, tol: float) -> bool:
+    def _reached(self, eef: np.ndarray, point: np.ndarray, tol: float, lead: float) -> bool:
         """Whether the end effector is within ``tol`` of ``point``, or, with a lead, level with it
-        or below it within ``tol`` horizontally."""
+        or below it and horizontally within ``tol``."""
         if np.linalg.norm(point - eef) < tol:
             return True
-        return self.params.lead > 0 and eef[2] < point[2] + tol and np.linalg.norm(point[:2] - eef[:2]) < tol
+        return lead > 0 and eef[2] < point[2] + tol and np.linalg.norm(point[:2] - eef[:2]) < tol
 
     def _next(self, phase: Phase) -> None:
         self._phase = phase
@@ -441,8 +443,8 @@ class ScriptedExpert:
                 ):
                     self._next(Phase.DESCEND)
             else:
-                translation = self._move(eef, grasp - np.array([0.0, 0.0, p.lead]), p.max_action_fine)
-                if self._reached(eef, grasp, p.tol_fine) or timed_out or stalled:
+                translation = self._move(eef, grasp - np.array([0.0, 0.0, p.grasp_lead]), p.max_action_fine)
+                if self._reached(eef, grasp, p.tol_fine, p.grasp_lead) or timed_out or stalled:
                     self._next(Phase.CLOSE)
         elif phase is Phase.CLOSE:
             gripper = 1.0
@@ -483,8 +485,8 @@ class ScriptedExpert:
                 goal[2] = target_top + p.place_clearance + bottom_below_eef
                 if subgoal.relation == "in":
                     goal[2] = min(goal[2], carry_z)
-                translation = self._move(eef, goal - np.array([0.0, 0.0, p.lead]), p.max_action_fine)
-                if self._reached(eef, goal, p.tol_coarse) or timed_out or stalled:
+                translation = self._move(eef, goal - np.array([0.0, 0.0, p.release_lead]), p.max_action_fine)
+                if self._reached(eef, goal, p.tol_coarse, p.release_lead) or timed_out or stalled:
                     self._next(Phase.OPEN)
         elif phase is Phase.OPEN:
             gripper = -1.0

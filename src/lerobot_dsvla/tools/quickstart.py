@@ -35,6 +35,7 @@ from typing import Any
 
 from lerobot_dsvla.envs.eef_target import ACTION_SPACES
 from lerobot_dsvla.envs.perturbation import DEFAULT_LEVELS, PERTURBATION_LEVELS
+from lerobot_dsvla.experts.pick_place import ExpertParams
 from lerobot_dsvla.presets import tiny_cpu_policy
 
 logger = logging.getLogger(__name__)
@@ -61,7 +62,8 @@ class QuickstartConfig:
     demo_noise: float = 0.3
     demo_noise_correlation: float = 0.0
     demo_perturb: list[str] = field(default_factory=lambda: ["d1", "d2"])
-    demo_lead: float = 0.0
+    demo_grasp_lead: float = 0.0
+    demo_release_lead: float = 0.0
     image_size: int = 64
     train_steps: int = 2000
     batch_size: int = 16
@@ -377,7 +379,9 @@ def run_quickstart(config: QuickstartConfig) -> dict[str, float]:
                 # LIBERO's fixed initial states make a soft reset equivalent and skip rebuilding the scene.
                 "hard_reset": False,
                 "action_space": config.action_space,
-                "expert_lead": config.demo_lead,
+                "expert_params": ExpertParams(
+                    grasp_lead=config.demo_grasp_lead, release_lead=config.demo_release_lead
+                ),
                 "progress": jobs == 1,
             }
             for part, folder in zip(parts, part_dirs, strict=True)
@@ -532,12 +536,21 @@ def build_parser() -> argparse.ArgumentParser:
         ),
     )
     parser.add_argument(
-        "--demo-lead",
+        "--demo-release-lead",
         type=float,
-        default=defaults.demo_lead,
+        default=defaults.demo_release_lead,
         help=(
-            "Metres the expert aims below its grasp and release points, closing or opening as it passes "
-            f"them (lerobot-dsvla-record --expert-lead; default {defaults.demo_lead})."
+            "Metres the expert aims below its release point, opening as it passes it "
+            f"(lerobot-dsvla-record --expert-release-lead; default {defaults.demo_release_lead})."
+        ),
+    )
+    parser.add_argument(
+        "--demo-grasp-lead",
+        type=float,
+        default=defaults.demo_grasp_lead,
+        help=(
+            "The same below the grasp point, closing as it passes it "
+            f"(lerobot-dsvla-record --expert-grasp-lead; default {defaults.demo_grasp_lead})."
         ),
     )
     parser.add_argument(
@@ -620,7 +633,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         demo_noise=args.demo_noise,
         demo_noise_correlation=args.demo_noise_correlation,
         demo_perturb=comma_list(args.demo_perturb),
-        demo_lead=args.demo_lead,
+        demo_grasp_lead=args.demo_grasp_lead,
+        demo_release_lead=args.demo_release_lead,
         image_size=args.image_size,
         train_steps=args.train_steps,
         batch_size=args.batch_size,

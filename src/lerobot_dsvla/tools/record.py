@@ -55,10 +55,12 @@ from lerobot_dsvla.envs.eef_target import (
     delta_to_eef_target,
 )
 from lerobot_dsvla.envs.perturbation import PERTURBATION_LEVELS
+from lerobot_dsvla.experts.pick_place import ExpertParams
 
 logger = logging.getLogger(__name__)
 
 DEFAULT_REPO_ID = "local/dsvla_libero_expert"
+MAX_EXPERT_LEAD = 0.05  # metres; more would drive the open fingers into the table or the object
 FPS = 20  # LIBERO's control frequency, LeRobot's LiberoEnv config fps
 STATE_NAMES = ["x", "y", "z", "axis_angle1", "axis_angle2", "axis_angle3", "gripper_left", "gripper_right"]
 ACTION_NAMES = ["x", "y", "z", "roll", "pitch", "yaw", "gripper"]
@@ -211,7 +213,7 @@ def record_dataset(
     policy_overrides: dict[str, Any] | None = None,
     keep_failed: bool | None = None,
     action_space: str = "delta",
-    expert_lead: float = 0.0,
+    expert_params: ExpertParams | None = None,
 ) -> RecordSummary:
     """Record scripted-expert episodes of LIBERO tasks into a local LeRobotDataset.
 
@@ -258,9 +260,9 @@ def record_dataset(
             (:func:`~lerobot_dsvla.envs.eef_target.delta_to_eef_target` of the frame's own state), for
             policies trained with ``--policy.action_space=eef_target``. A driving ``policy_path`` acts
             through its own post-processor, so it may use either space.
-        expert_lead: Metres the expert aims below its grasp and release points while descending and
-            lowering (:class:`~lerobot_dsvla.experts.pick_place.ExpertParams` ``lead``); it closes or
-            opens once it reaches or passes them. 0 aims at the points.
+        expert_params: The scripted expert's gains, tolerances and leads (e.g.
+            ``ExpertParams(release_lead=0.02)``: aim 2 cm below the release point and open on passing
+            it); ``None``: the defaults.
 
     Returns:
         A :class:`RecordSummary`. The dataset exists only when ``n_saved > 0``.
@@ -286,8 +288,11 @@ def record_dataset(
             f"{action_noise_correlation!r}."
         )
     check_action_space(action_space)
-    if not np.isfinite(expert_lead) or not 0 <= expert_lead <= 0.05:
-        raise ValueError(f"expert_lead must be in [0, 0.05] metres, got {expert_lead!r}.")
+    expert_params = expert_params or ExpertParams()
+    for name in ("grasp_lead", "release_lead"):
+        lead = getattr(expert_params, name)
+        if not np.isfinite(lead) or not 0 <= lead <= MAX_EXPERT_LEAD:
+            raise ValueError(f"the expert's {name} must be in [0, {MAX_EXPERT_LEAD}] metres, got {lead!r}.")
     if episodes_per_task < 1:
         raise ValueError(f"episodes_per_task must be >= 1, got {episodes_per_task}.")
     if image_size < 8:
@@ -321,7 +326,7 @@ def record_dataset(
     from tqdm.auto import tqdm
 
     from lerobot_dsvla.envs.configs import LiberoPerturbedEnvConfig
-    from lerobot_dsvla.experts import ExpertParams, ScriptedExpert, raw_observation
+    from lerobot_dsvla.experts import ScriptedExpert, raw_observation
 
     t0 = time.perf_counter()
     suite_obj = _get_suite(suite)
@@ -371,7 +376,7 @@ def record_dataset(
                     obs, _ = env.reset(seed=seed + episode_counter)
                     share_rng = np.random.default_rng([seed, episode_counter])
                     episode_counter += 1
-                    expert = ScriptedExpert.from_env(base, ExpertParams(lead=expert_lead))
+                    expert = ScriptedExpert.from_env(base, expert_params)
                     if actor is not None:
                         actor.reset()
                     frames: list[dict[str, Any]] = []
@@ -597,13 +602,19 @@ def build_parser() -> argparse.ArgumentParser:
         ),
     )
     parser.add_argument(
-        "--expert-lead",
+        "--expert-release-lead",
         type=float,
         default=0.0,
         help=(
-            "Metres the expert aims below its grasp and release points while descending and lowering; "
-            "it closes or opens once it reaches or passes them (default 0: aim at the points)."
+            "Metres the expert aims below its release point while lowering; it opens once it reaches or "
+            "passes the point (default 0: aim at the point)."
         ),
+    )
+    parser.add_argument(
+        "--expert-grasp-lead",
+        type=float,
+        default=0.0,
+        help="The same below the grasp point while descending, closing as it passes (default 0).",
     )
     return parser
 
@@ -660,7 +671,9 @@ def main(argv: Sequence[str] | None = None) -> int:
             policy_overrides=parse_field_values(args.policy_override, "--policy-override") or None,
             keep_failed=False if args.successful_only else None,
             action_space=args.action_space,
-            expert_lead=args.expert_lead,
+            expert_params=ExpertParams(
+                grasp_lead=args.expert_grasp_lead, release_lead=args.expert_release_lead
+            ),
         )
     except (FileExistsError, FileNotFoundError, ValueError) as err:
         print(f"lerobot-dsvla-record: error: {err}", file=sys.stderr)
