@@ -19,7 +19,7 @@ def test_quickstart_runs_end_to_end_and_resumes(tmp_path, libero_assets, capsys)
     args = [
         "--output-dir", str(out), "--demos", "2", "--demo-perturb", "d1", "--train-steps", "4",
         "--batch-size", "4", "--eval-episodes", "1", "--episode-length", "48",
-        "--assets-dir", str(libero_assets), "--action-space", "eef_target",
+        "--assets-dir", str(libero_assets),
     ]  # fmt: skip
     assert main(args) == 0
     printed = capsys.readouterr().out
@@ -98,24 +98,27 @@ def test_noise_correlation_and_train_workers_reach_their_stages(tmp_path, monkey
     with pytest.raises(RecorderCalledError):
         main(argv)
     assert seen["action_noise"] == 0.2 and seen["action_noise_correlation"] == 0.9
-    assert seen["action_space"] == "delta"  # the default: LIBERO's own deltas
-    with pytest.raises(RecorderCalledError):
-        main([*argv, "--action-space", "eef_target", "--demo-release-lead", "0.02"])
+    # The defaults: end-effector targets, and an expert that aims 2 cm below its release point.
     assert seen["action_space"] == "eef_target"
     assert seen["expert_params"].release_lead == 0.02 and seen["expert_params"].grasp_lead == 0.0
+    with pytest.raises(RecorderCalledError):
+        main([*argv, "--action-space", "delta", "--demo-release-lead", "0", "--demo-grasp-lead", "0.01"])
+    assert seen["action_space"] == "delta"
+    assert seen["expert_params"].release_lead == 0.0 and seen["expert_params"].grasp_lead == 0.01
     config = QuickstartConfig(output_dir=tmp_path, train_workers=1)
     arguments = train_arguments(config, tmp_path / "backbone", tmp_path / "data", tmp_path / "train")
     assert "--num_workers=1" in arguments and "--num_workers=0" not in arguments
-    default = train_arguments(QuickstartConfig(output_dir=tmp_path), tmp_path, tmp_path, tmp_path / "t")
-    assert "--num_workers=0" in default and "--policy.action_space=delta" in default
-    assert "--policy.n_action_steps=8" in default and not any("temporal_ensemble" in a for a in default)
-    targets = train_arguments(
-        QuickstartConfig(output_dir=tmp_path, action_space="eef_target"), tmp_path, tmp_path, tmp_path / "t"
-    )
+    targets = train_arguments(QuickstartConfig(output_dir=tmp_path), tmp_path, tmp_path, tmp_path / "t")
+    assert "--num_workers=0" in targets
     assert (
         "--policy.action_space=eef_target" in targets and "--policy.temporal_ensemble_coeff=0.01" in targets
     )
     assert "--policy.n_action_steps=1" in targets and "--policy.n_action_steps=8" not in targets
+    deltas = train_arguments(
+        QuickstartConfig(output_dir=tmp_path, action_space="delta"), tmp_path, tmp_path, tmp_path / "t"
+    )
+    assert "--policy.action_space=delta" in deltas
+    assert "--policy.n_action_steps=8" in deltas and not any("temporal_ensemble" in a for a in deltas)
 
 
 def test_demo_parts_split_the_demos_over_disjoint_initial_states():

@@ -13,11 +13,11 @@ minutes on a CPU and act well at that size; ``benchmarks/RESULTS.md`` has the me
   only that one.
 - ``vlm_layers=[-1]``: the tiny backbone has two decoder layers, so no ``hidden_states[-6:-1]``.
 
-``lerobot-dsvla-quickstart --action-space eef_target`` records its demonstrations with end-effector
-targets as actions (which the policy follows from the dataset's action names) and executes them with
-``n_action_steps=1, temporal_ensemble_coeff=0.01``: a policy of this size learns the mean path but not
-the expert's feedback from the state, and replaying waypoints corrects its drift where replaying
-deltas accumulates it.
+``lerobot-dsvla-quickstart`` records its demonstrations with end-effector targets as actions (which
+the policy follows from the dataset's action names; ``--action-space delta`` keeps LIBERO's deltas)
+and executes them with ``n_action_steps=1, temporal_ensemble_coeff=0.01``: a policy of this size
+learns the mean path but not the expert's feedback from the state, and replaying waypoints corrects
+its drift where replaying deltas accumulates it.
 """
 
 import json

@@ -6,8 +6,9 @@ Stages, each in its own folder under ``--output-dir`` and skipped when already c
 2. ``data/``      scripted-expert demonstrations on one LIBERO task, recorded from initial
    states the evaluation does not use, into a LeRobotDataset v3, with noise injected into the
    executed motion and a third of them each under d1 and d2 (the labels stay the expert's
-   commands) so the policy learns to recover;
-3. ``train/``     DS-VLA trained on them with ``lerobot-train``;
+   commands, as the end-effector positions they aim at) so the policy learns to recover;
+3. ``train/``     DS-VLA trained on them with ``lerobot-train``, executing each step as the temporal
+   ensemble of its chunks;
 4. ``benchmark/`` ``lerobot-dsvla-benchmark``: the trained policy and the expert, clean and under
    d1-d3, through ``lerobot-eval`` on the ``libero_perturbed`` env;
 5. ``report/``    ``lerobot-dsvla-report``: tables, ``summary.json`` and plots.
@@ -53,7 +54,7 @@ EEF_TARGET_EXECUTION: dict[str, Any] = {"n_action_steps": 1, "temporal_ensemble_
 
 @dataclass
 class QuickstartConfig:
-    """Sizes of the quickstart; the defaults finish in about 24 minutes on 2 CPU cores."""
+    """Sizes and recipe of the quickstart; the defaults take about half an hour on 2 CPU cores."""
 
     output_dir: Path
     suite: str = "libero_object"
@@ -63,7 +64,7 @@ class QuickstartConfig:
     demo_noise_correlation: float = 0.0
     demo_perturb: list[str] = field(default_factory=lambda: ["d1", "d2"])
     demo_grasp_lead: float = 0.0
-    demo_release_lead: float = 0.0
+    demo_release_lead: float = 0.02
     image_size: int = 64
     train_steps: int = 2000
     batch_size: int = 16
@@ -78,7 +79,7 @@ class QuickstartConfig:
     assets_dir: str | None = None
     seed: int = 1000
     policy_overrides: dict[str, Any] = field(default_factory=dict)
-    action_space: str = "delta"
+    action_space: str = "eef_target"
 
     @property
     def stage_dirs(self) -> dict[str, Path]:
