@@ -448,7 +448,7 @@ class ScriptedExpert:
                     self._next(Phase.CLOSE)
         elif phase is Phase.CLOSE:
             gripper = 1.0
-            translation = self._move(eef, obj_pos + self._grasp_rel, p.max_action_fine)
+            translation = self._move(eef, self.grasp_point(raw_obs), p.max_action_fine)
             if self._phase_steps >= p.close_steps:
                 self._grasp_offset = obj_pos - eef
                 target_xy, _ = self._target_point(raw_obs)
