@@ -25,6 +25,14 @@ def test_supports_and_unsupported_goal() -> None:
         ScriptedExpert([["in", "a_1", "b_1"], ["turnon", "flat_stove_1"]])
 
 
+def test_expert_params_reject_leads_out_of_range() -> None:
+    with pytest.raises(ValueError, match=r"grasp_lead must be in \[0, 0.05\] metres, got -0.01"):
+        ExpertParams(grasp_lead=-0.01)
+    with pytest.raises(ValueError, match="release_lead must be in"):
+        ExpertParams(release_lead=float("nan"))
+    assert ExpertParams(grasp_lead=0.05, release_lead=0.02).release_lead == 0.02
+
+
 def test_raw_env_of_rejects_unbuilt_env() -> None:
     class Unbuilt:
         _env = None

@@ -37,6 +37,8 @@ import numpy as np
 
 from lerobot_dsvla.envs.perturbation import METRES_PER_ACTION_UNIT
 
+MAX_LEAD = 0.05  # metres below a grasp or release point; more drives the fingers into the table or object
+
 # Verified: 5 of 5 fixed initial states (0-4) solved for each listed task, physics-only rollouts,
 # 90-130 steps (spatial, object, goal) and 210-240 steps (libero_10's two-object tasks). Left out:
 # tasks whose goal is not pick-and-place (drawers, stove knob, pushing), and those measured to fail:
@@ -175,6 +177,12 @@ class ExpertParams:
     # trigger never comes.
     grasp_lead: float = 0.0
     release_lead: float = 0.0
+
+    def __post_init__(self) -> None:
+        for name in ("grasp_lead", "release_lead"):
+            lead = getattr(self, name)
+            if not np.isfinite(lead) or not 0 <= lead <= MAX_LEAD:
+                raise ValueError(f"the expert's {name} must be in [0, {MAX_LEAD}] metres, got {lead!r}.")
 
 
 @dataclass

@@ -330,6 +330,7 @@ def run_quickstart(config: QuickstartConfig) -> dict[str, float]:
 
     dirs = config.stage_dirs
     parts = demo_parts(config.demos, config.demo_perturb)  # checked before any stage runs
+    expert_params = ExpertParams(grasp_lead=config.demo_grasp_lead, release_lead=config.demo_release_lead)
     config.output_dir.mkdir(parents=True, exist_ok=True)
     env = subprocess_env(config.torch_threads, config.assets_dir)
     os.environ.update({k: env[k] for k in ("MUJOCO_GL", "OMP_NUM_THREADS")})
@@ -380,9 +381,7 @@ def run_quickstart(config: QuickstartConfig) -> dict[str, float]:
                 # LIBERO's fixed initial states make a soft reset equivalent and skip rebuilding the scene.
                 "hard_reset": False,
                 "action_space": config.action_space,
-                "expert_params": ExpertParams(
-                    grasp_lead=config.demo_grasp_lead, release_lead=config.demo_release_lead
-                ),
+                "expert_params": expert_params,
                 "progress": jobs == 1,
             }
             for part, folder in zip(parts, part_dirs, strict=True)

@@ -60,7 +60,6 @@ from lerobot_dsvla.experts.pick_place import ExpertParams
 logger = logging.getLogger(__name__)
 
 DEFAULT_REPO_ID = "local/dsvla_libero_expert"
-MAX_EXPERT_LEAD = 0.05  # metres; more would drive the open fingers into the table or the object
 FPS = 20  # LIBERO's control frequency, LeRobot's LiberoEnv config fps
 STATE_NAMES = ["x", "y", "z", "axis_angle1", "axis_angle2", "axis_angle3", "gripper_left", "gripper_right"]
 ACTION_NAMES = ["x", "y", "z", "roll", "pitch", "yaw", "gripper"]
@@ -288,11 +287,7 @@ def record_dataset(
             f"{action_noise_correlation!r}."
         )
     check_action_space(action_space)
-    expert_params = expert_params or ExpertParams()
-    for name in ("grasp_lead", "release_lead"):
-        lead = getattr(expert_params, name)
-        if not np.isfinite(lead) or not 0 <= lead <= MAX_EXPERT_LEAD:
-            raise ValueError(f"the expert's {name} must be in [0, {MAX_EXPERT_LEAD}] metres, got {lead!r}.")
+    expert_params = expert_params or ExpertParams()  # checks its own leads on construction
     if episodes_per_task < 1:
         raise ValueError(f"episodes_per_task must be >= 1, got {episodes_per_task}.")
     if image_size < 8:
