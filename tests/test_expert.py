@@ -33,6 +33,32 @@ def test_expert_params_reject_leads_out_of_range() -> None:
     assert ExpertParams(grasp_lead=0.05, release_lead=0.02).release_lead == 0.02
 
 
+def test_expert_params_reject_a_negative_descent_cone() -> None:
+    with pytest.raises(ValueError, match=r"descent_cone must be a finite slope >= 0 .* got -1.0"):
+        ExpertParams(descent_cone=-1.0)
+    with pytest.raises(ValueError, match="descent_cone"):
+        ExpertParams(descent_cone=float("inf"))
+
+
+def test_descent_cone_raises_the_goal_while_off_the_grasp_axis() -> None:
+    params = ExpertParams(descent_cone=6.0, grasp_lead=0.01)
+    expert = ScriptedExpert([["in", "a_1", "b_1"]], params)
+    grasp = np.array([0.1, -0.2, 0.05])
+    # On the axis, or within tol_fine of it: the goal is the lead below the grasp point.
+    for off in (0.0, params.tol_fine * 0.99):
+        goal = expert.descent_goal(grasp + np.array([off, 0.0, 0.04]), grasp)
+        np.testing.assert_allclose(goal, grasp - [0, 0, params.grasp_lead])
+    # 1 cm off: raised by (0.01 - tol_fine) * 6, horizontally still at the grasp point.
+    goal = expert.descent_goal(grasp + np.array([0.0, 0.01, 0.04]), grasp)
+    np.testing.assert_allclose(goal, grasp + [0, 0, 6.0 * (0.01 - params.tol_fine) - params.grasp_lead])
+    # Far off: raised by the hover height at most.
+    goal = expert.descent_goal(grasp + np.array([0.1, 0.0, 0.0]), grasp)
+    np.testing.assert_allclose(goal, grasp + [0, 0, params.hover_height - params.grasp_lead])
+    # Off: straight at the lead point however far off.
+    straight = ScriptedExpert([["in", "a_1", "b_1"]], ExpertParams(grasp_lead=0.01))
+    np.testing.assert_allclose(straight.descent_goal(grasp + [0.1, 0, 0], grasp), grasp - [0, 0, 0.01])
+
+
 def test_raw_env_of_rejects_unbuilt_env() -> None:
     class Unbuilt:
         _env = None

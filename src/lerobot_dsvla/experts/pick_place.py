@@ -177,12 +177,22 @@ class ExpertParams:
     # trigger never comes.
     grasp_lead: float = 0.0
     release_lead: float = 0.0
+    # Descend inside a cone around the grasp point's vertical: while the end effector is more than
+    # tol_fine off the axis horizontally, its goal is raised descent_cone metres per metre of that
+    # excess (at most hover_height), so the fingers line up before they reach the object's top instead
+    # of landing on it. 0 descends straight.
+    descent_cone: float = 0.0
 
     def __post_init__(self) -> None:
         for name in ("grasp_lead", "release_lead"):
             lead = getattr(self, name)
             if not np.isfinite(lead) or not 0 <= lead <= MAX_LEAD:
                 raise ValueError(f"the expert's {name} must be in [0, {MAX_LEAD}] metres, got {lead!r}.")
+        if not np.isfinite(self.descent_cone) or self.descent_cone < 0:
+            raise ValueError(
+                f"the expert's descent_cone must be a finite slope >= 0 (metres of height per metre off "
+                f"the grasp axis; 0 turns it off), got {self.descent_cone!r}."
+            )
 
 
 @dataclass
@@ -396,6 +406,16 @@ class ScriptedExpert:
             delta *= cap / norm
         return delta
 
+    def descent_goal(self, eef: np.ndarray, grasp: np.ndarray) -> np.ndarray:
+        """Where the descent aims from ``eef``: ``grasp_lead`` below the grasp point, raised by the
+        descent cone while the end effector is off the grasp point's vertical."""
+        p = self.params
+        goal = grasp - np.array([0.0, 0.0, p.grasp_lead])
+        if p.descent_cone > 0:
+            off_axis = float(np.linalg.norm(grasp[:2] - eef[:2])) - p.tol_fine
+            goal[2] += float(np.clip(p.descent_cone * off_axis, 0.0, p.hover_height))
+        return goal
+
     def _reached(self, eef: np.ndarray, point: np.ndarray, tol: float, lead: float) -> bool:
         """Whether the end effector is within ``tol`` of ``point``, or, with a lead, level with it
         or below it and horizontally within ``tol``."""
@@ -451,7 +471,7 @@ class ScriptedExpert:
                 ):
                     self._next(Phase.DESCEND)
             else:
-                translation = self._move(eef, grasp - np.array([0.0, 0.0, p.grasp_lead]), p.max_action_fine)
+                translation = self._move(eef, self.descent_goal(eef, grasp), p.max_action_fine)
                 if self._reached(eef, grasp, p.tol_fine, p.grasp_lead) or timed_out or stalled:
                     self._next(Phase.CLOSE)
         elif phase is Phase.CLOSE:

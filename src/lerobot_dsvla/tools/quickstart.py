@@ -65,6 +65,7 @@ class QuickstartConfig:
     demo_perturb: list[str] = field(default_factory=lambda: ["d1", "d2"])
     demo_grasp_lead: float = 0.0
     demo_release_lead: float = 0.02
+    demo_descent_cone: float = 0.0
     image_size: int = 64
     train_steps: int = 2000
     batch_size: int = 16
@@ -330,7 +331,11 @@ def run_quickstart(config: QuickstartConfig) -> dict[str, float]:
 
     dirs = config.stage_dirs
     parts = demo_parts(config.demos, config.demo_perturb)  # checked before any stage runs
-    expert_params = ExpertParams(grasp_lead=config.demo_grasp_lead, release_lead=config.demo_release_lead)
+    expert_params = ExpertParams(
+        grasp_lead=config.demo_grasp_lead,
+        release_lead=config.demo_release_lead,
+        descent_cone=config.demo_descent_cone,
+    )
     config.output_dir.mkdir(parents=True, exist_ok=True)
     env = subprocess_env(config.torch_threads, config.assets_dir)
     os.environ.update({k: env[k] for k in ("MUJOCO_GL", "OMP_NUM_THREADS")})
@@ -554,6 +559,15 @@ def build_parser() -> argparse.ArgumentParser:
         ),
     )
     parser.add_argument(
+        "--demo-descent-cone",
+        type=float,
+        default=defaults.demo_descent_cone,
+        help=(
+            "Metres the expert's descent stays above the grasp point per metre it is off the grasp "
+            f"point's vertical (lerobot-dsvla-record --expert-descent-cone; default {defaults.demo_descent_cone})."
+        ),
+    )
+    parser.add_argument(
         "--action-space",
         default=defaults.action_space,
         choices=list(ACTION_SPACES),
@@ -634,6 +648,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         demo_noise_correlation=args.demo_noise_correlation,
         demo_perturb=comma_list(args.demo_perturb),
         demo_grasp_lead=args.demo_grasp_lead,
+        demo_descent_cone=args.demo_descent_cone,
         demo_release_lead=args.demo_release_lead,
         image_size=args.image_size,
         train_steps=args.train_steps,

@@ -611,6 +611,16 @@ def build_parser() -> argparse.ArgumentParser:
         default=0.0,
         help="The same below the grasp point while descending, closing as it passes (default 0).",
     )
+    parser.add_argument(
+        "--expert-descent-cone",
+        type=float,
+        default=0.0,
+        help=(
+            "Metres the descent's goal stays above the grasp point per metre the end effector is off its "
+            "vertical, so the fingers line up before they reach the object's top (default 0: descend "
+            "straight)."
+        ),
+    )
     return parser
 
 
@@ -667,7 +677,9 @@ def main(argv: Sequence[str] | None = None) -> int:
             keep_failed=False if args.successful_only else None,
             action_space=args.action_space,
             expert_params=ExpertParams(
-                grasp_lead=args.expert_grasp_lead, release_lead=args.expert_release_lead
+                grasp_lead=args.expert_grasp_lead,
+                release_lead=args.expert_release_lead,
+                descent_cone=args.expert_descent_cone,
             ),
         )
     except (FileExistsError, FileNotFoundError, ValueError) as err:
