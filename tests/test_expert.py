@@ -182,3 +182,65 @@ def test_expert_with_leads_aims_below_its_grasp_and_release_points_and_acts_as_i
     # (without a lead they stay above the release point, at most tol_coarse below the opening height).
     assert opened_z is not None and lowering_goals
     assert opened_z - min(lowering_goals) > params.tol_coarse + 0.003, (opened_z, min(lowering_goals))
+
+
+def _pushed_descents(params: ExpertParams, init_states: list[int], push: float = 0.35) -> tuple[list, list]:
+    """Run the expert with its executed motion pushed sideways (+x, ``push`` action units) for the first
+    15 steps of every descent, as an unlucky policy or a perturbation would.
+
+    Returns:
+        Per episode whether it succeeded, and for every DESCEND step the end effector's horizontal
+        distance from the grasp point's vertical, its height above the object's top and the
+        commanded vertical motion (action units).
+    """
+    env, states = _physics_env("libero_object", 0)
+    successes, steps = [], []
+    try:
+        for k in init_states:
+            env.reset()
+            obs = env.set_init_state(states[k])
+            for _ in range(SETTLE_STEPS):
+                obs, *_ = env.step([0, 0, 0, 0, 0, 0, -1])
+            expert = ScriptedExpert.from_env(env, params)
+            success, descending = False, 0
+            for _ in range(400):
+                eef = np.asarray(obs["robot0_eef_pos"], dtype=float)
+                grasp = expert.grasp_point(obs)
+                phase = expert.phase
+                action = expert.act(obs)
+                if phase is Phase.DESCEND:
+                    above_top = eef[2] - (grasp[2] + params.grasp_depth)
+                    steps.append(
+                        (float(np.linalg.norm(eef[:2] - grasp[:2])), float(above_top), float(action[2]))
+                    )
+                    descending += 1
+                    if descending <= 15:
+                        action[0] = np.clip(action[0] + push, -1.0, 1.0)
+                obs, *_ = env.step(action)
+                if env.check_success():
+                    success = True
+                    break
+            successes.append(success)
+    finally:
+        env.close()
+    return successes, steps
+
+
+@pytest.mark.libero
+def test_descent_cone_stops_descending_onto_the_object_top_while_off_axis(libero_assets: Path) -> None:
+    """Pushed off the can's axis while descending, the straight descent drives the open fingers down
+    onto the can's rim; inside the cone the expert stays above the can until it is back over the axis,
+    and still grasps."""
+    off_axis, near_top = 0.012, 0.02  # further off than this, the open fingers land on the can's rim
+
+    def over_rim(steps: list) -> list:
+        return [
+            (round(xy, 4), round(dz, 4)) for xy, dz, vz in steps if xy > off_axis and dz < near_top and vz < 0
+        ]
+
+    straight_ok, straight = _pushed_descents(ExpertParams(), [0, 1])
+    cone_ok, cone = _pushed_descents(ExpertParams(descent_cone=6.0), [0, 1])
+    assert all(cone_ok), cone_ok
+    assert over_rim(straight), ("the straight descent never drove down over the rim", straight_ok)
+    assert max(xy for xy, *_ in cone) > 1.5 * off_axis, "the push never took the cone run off the axis"
+    assert not over_rim(cone), over_rim(cone)

@@ -98,13 +98,19 @@ def test_noise_correlation_and_train_workers_reach_their_stages(tmp_path, monkey
     with pytest.raises(RecorderCalledError):
         main(argv)
     assert seen["action_noise"] == 0.2 and seen["action_noise_correlation"] == 0.9
-    # The defaults: end-effector targets, and an expert that aims 2 cm below its release point.
+    # The defaults: end-effector targets, and an expert that aims 2 cm below its release point and
+    # descends inside a cone of slope 6 around the grasp point's vertical.
     assert seen["action_space"] == "eef_target"
     assert seen["expert_params"].release_lead == 0.02 and seen["expert_params"].grasp_lead == 0.0
+    assert seen["expert_params"].descent_cone == 6.0
     with pytest.raises(RecorderCalledError):
-        main([*argv, "--action-space", "delta", "--demo-release-lead", "0", "--demo-grasp-lead", "0.01"])
+        main(
+            [*argv, "--action-space", "delta", "--demo-release-lead", "0", "--demo-grasp-lead", "0.01"]
+            + ["--demo-descent-cone", "0"]
+        )
     assert seen["action_space"] == "delta"
     assert seen["expert_params"].release_lead == 0.0 and seen["expert_params"].grasp_lead == 0.01
+    assert seen["expert_params"].descent_cone == 0.0
     config = QuickstartConfig(output_dir=tmp_path, train_workers=1)
     arguments = train_arguments(config, tmp_path / "backbone", tmp_path / "data", tmp_path / "train")
     assert "--num_workers=1" in arguments and "--num_workers=0" not in arguments

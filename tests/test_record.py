@@ -314,6 +314,9 @@ def test_noise_correlation_must_be_below_one(tmp_path: Path, capsys: pytest.Capt
     assert main([*argv, "--expert-release-lead", "0.2"]) == 2
     assert "the expert's release_lead must be in [0, 0.05] metres, got 0.2" in capsys.readouterr().err
     assert not (tmp_path / "ds").exists()
+    assert main([*argv, "--expert-descent-cone", "-2"]) == 2
+    assert "the expert's descent_cone must be a finite slope >= 0" in capsys.readouterr().err
+    assert not (tmp_path / "ds").exists()
 
 
 @pytest.mark.parametrize(

@@ -65,7 +65,7 @@ class QuickstartConfig:
     demo_perturb: list[str] = field(default_factory=lambda: ["d1", "d2"])
     demo_grasp_lead: float = 0.0
     demo_release_lead: float = 0.02
-    demo_descent_cone: float = 0.0
+    demo_descent_cone: float = 6.0
     image_size: int = 64
     train_steps: int = 2000
     batch_size: int = 16
