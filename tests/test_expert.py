@@ -238,8 +238,9 @@ def test_descent_cone_stops_descending_onto_the_object_top_while_off_axis(libero
             (round(xy, 4), round(dz, 4)) for xy, dz, vz in steps if xy > off_axis and dz < near_top and vz < 0
         ]
 
-    straight_ok, straight = _pushed_descents(ExpertParams(), [0, 1])
-    cone_ok, cone = _pushed_descents(ExpertParams(descent_cone=6.0), [0, 1])
+    # The quickstart's expert (a 2 cm grasp lead), with and without its cone.
+    straight_ok, straight = _pushed_descents(ExpertParams(grasp_lead=0.02), [0, 1])
+    cone_ok, cone = _pushed_descents(ExpertParams(grasp_lead=0.02, descent_cone=9.0), [0, 1])
     assert all(cone_ok), cone_ok
     assert over_rim(straight), ("the straight descent never drove down over the rim", straight_ok)
     assert max(xy for xy, *_ in cone) > 1.5 * off_axis, "the push never took the cone run off the axis"

@@ -98,11 +98,11 @@ def test_noise_correlation_and_train_workers_reach_their_stages(tmp_path, monkey
     with pytest.raises(RecorderCalledError):
         main(argv)
     assert seen["action_noise"] == 0.2 and seen["action_noise_correlation"] == 0.9
-    # The defaults: end-effector targets, and an expert that aims 2 cm below its release point and
-    # descends inside a cone of slope 6 around the grasp point's vertical.
+    # The defaults: end-effector targets, and an expert that aims 2 cm below its grasp and release
+    # points and descends inside a cone of slope 9 around the grasp point's vertical.
     assert seen["action_space"] == "eef_target"
-    assert seen["expert_params"].release_lead == 0.02 and seen["expert_params"].grasp_lead == 0.0
-    assert seen["expert_params"].descent_cone == 6.0
+    assert seen["expert_params"].release_lead == 0.02 and seen["expert_params"].grasp_lead == 0.02
+    assert seen["expert_params"].descent_cone == 9.0
     with pytest.raises(RecorderCalledError):
         main(
             [*argv, "--action-space", "delta", "--demo-release-lead", "0", "--demo-grasp-lead", "0.01"]

@@ -17,7 +17,9 @@ minutes on a CPU and act well at that size; ``benchmarks/RESULTS.md`` has the me
 the policy follows from the dataset's action names; ``--action-space delta`` keeps LIBERO's deltas)
 and executes them with ``n_action_steps=1, temporal_ensemble_coeff=0.01``: a policy of this size
 learns the mean path but not the expert's feedback from the state, and replaying waypoints corrects
-its drift where replaying deltas accumulates it.
+its drift where replaying deltas accumulates it. Its expert descends inside a cone over the object
+(``--demo-descent-cone 9``) and aims 2 cm through its grasp and release points (``--demo-grasp-lead``,
+``--demo-release-lead``), so the waypoints near the can line the fingers up and then drive through.
 """
 
 import json

@@ -6,7 +6,9 @@ Stages, each in its own folder under ``--output-dir`` and skipped when already c
 2. ``data/``      scripted-expert demonstrations on one LIBERO task, recorded from initial
    states the evaluation does not use, into a LeRobotDataset v3, with noise injected into the
    executed motion and a third of them each under d1 and d2 (the labels stay the expert's
-   commands, as the end-effector positions they aim at) so the policy learns to recover;
+   commands, as the end-effector positions they aim at) so the policy learns to recover; the
+   expert descends inside a cone over the object and aims 2 cm through its grasp and release
+   points, so the labels line the fingers up before the object's top and then drive through;
 3. ``train/``     DS-VLA trained on them with ``lerobot-train``, executing each step as the temporal
    ensemble of its chunks;
 4. ``benchmark/`` ``lerobot-dsvla-benchmark``: the trained policy and the expert, clean and under
@@ -63,9 +65,9 @@ class QuickstartConfig:
     demo_noise: float = 0.3
     demo_noise_correlation: float = 0.0
     demo_perturb: list[str] = field(default_factory=lambda: ["d1", "d2"])
-    demo_grasp_lead: float = 0.0
+    demo_grasp_lead: float = 0.02
     demo_release_lead: float = 0.02
-    demo_descent_cone: float = 6.0
+    demo_descent_cone: float = 9.0
     image_size: int = 64
     train_steps: int = 2000
     batch_size: int = 16
