@@ -565,8 +565,9 @@ def build_parser() -> argparse.ArgumentParser:
         type=float,
         default=defaults.demo_descent_cone,
         help=(
-            "Metres the expert's descent stays above the grasp point per metre it is off the grasp "
-            f"point's vertical (lerobot-dsvla-record --expert-descent-cone; default {defaults.demo_descent_cone})."
+            "Metres the expert's descent goal is raised per metre it is more than 6 mm off the grasp "
+            "point's vertical (lerobot-dsvla-record --expert-descent-cone; default "
+            f"{defaults.demo_descent_cone})."
         ),
     )
     parser.add_argument(
@@ -650,8 +651,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         demo_noise_correlation=args.demo_noise_correlation,
         demo_perturb=comma_list(args.demo_perturb),
         demo_grasp_lead=args.demo_grasp_lead,
-        demo_descent_cone=args.demo_descent_cone,
         demo_release_lead=args.demo_release_lead,
+        demo_descent_cone=args.demo_descent_cone,
         image_size=args.image_size,
         train_steps=args.train_steps,
         batch_size=args.batch_size,

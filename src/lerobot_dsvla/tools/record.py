@@ -616,9 +616,9 @@ def build_parser() -> argparse.ArgumentParser:
         type=float,
         default=0.0,
         help=(
-            "Metres the descent's goal stays above the grasp point per metre the end effector is off its "
-            "vertical, so the fingers line up before they reach the object's top (default 0: descend "
-            "straight)."
+            "Metres the descent's goal is raised per metre the end effector is more than 6 mm (the "
+            "expert's tol_fine) off the grasp point's vertical, at most the hover height, so the fingers "
+            "line up before they reach the object's top (default 0: descend straight)."
         ),
     )
     return parser
