@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import os
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -91,8 +92,18 @@ def _physics_env(suite_name: str, task_id: int) -> tuple[Any, np.ndarray]:
 
 
 def _run_episodes(
-    suite_name: str, task_id: int, init_states: list[int], max_steps: int = 400
+    suite_name: str,
+    task_id: int,
+    init_states: list[int],
+    max_steps: int = 400,
+    params: ExpertParams | None = None,
+    on_step: Callable[[ScriptedExpert, dict, Phase, np.ndarray], np.ndarray] | None = None,
 ) -> list[int | None]:
+    """Run the expert from each initial state and return each episode's length (None: it failed).
+
+    ``on_step(expert, obs, phase, action)``, if given, sees every step's observation, the phase the
+    expert acted in and its action, and returns the action to execute.
+    """
     env, states = _physics_env(suite_name, task_id)
     lengths: list[int | None] = []
     try:
@@ -101,12 +112,15 @@ def _run_episodes(
             obs = env.set_init_state(states[k % len(states)])
             for _ in range(SETTLE_STEPS):
                 obs, *_ = env.step([0, 0, 0, 0, 0, 0, -1])
-            expert = ScriptedExpert.from_env(env)
+            expert = ScriptedExpert.from_env(env, params)
             length = None
             for step in range(max_steps):
+                phase = expert.phase
                 action = expert.act(obs)
                 assert action.shape == (7,) and action.dtype == np.float32
                 assert np.all(np.abs(action) <= 1.0) and np.all(action[3:6] == 0.0)
+                if on_step is not None:
+                    action = on_step(expert, obs, phase, action)
                 obs, *_ = env.step(action)
                 if env.check_success():
                     length = step + 1
@@ -193,37 +207,25 @@ def _pushed_descents(params: ExpertParams, init_states: list[int], push: float =
         distance from the grasp point's vertical, its height above the object's top and the
         commanded vertical motion (action units).
     """
-    env, states = _physics_env("libero_object", 0)
-    successes, steps = [], []
-    try:
-        for k in init_states:
-            env.reset()
-            obs = env.set_init_state(states[k])
-            for _ in range(SETTLE_STEPS):
-                obs, *_ = env.step([0, 0, 0, 0, 0, 0, -1])
-            expert = ScriptedExpert.from_env(env, params)
-            success, descending = False, 0
-            for _ in range(400):
-                eef = np.asarray(obs["robot0_eef_pos"], dtype=float)
-                grasp = expert.grasp_point(obs)
-                phase = expert.phase
-                action = expert.act(obs)
-                if phase is Phase.DESCEND:
-                    above_top = eef[2] - (grasp[2] + params.grasp_depth)
-                    steps.append(
-                        (float(np.linalg.norm(eef[:2] - grasp[:2])), float(above_top), float(action[2]))
-                    )
-                    descending += 1
-                    if descending <= 15:
-                        action[0] = np.clip(action[0] + push, -1.0, 1.0)
-                obs, *_ = env.step(action)
-                if env.check_success():
-                    success = True
-                    break
-            successes.append(success)
-    finally:
-        env.close()
-    return successes, steps
+    steps: list[tuple[float, float, float]] = []
+    episode: dict[str, Any] = {"expert": None, "descending": 0}  # DESCEND steps of this episode's expert
+
+    def push_while_descending(
+        expert: ScriptedExpert, obs: dict, phase: Phase, action: np.ndarray
+    ) -> np.ndarray:
+        if episode["expert"] is not expert:
+            episode.update(expert=expert, descending=0)
+        if phase is Phase.DESCEND:
+            eef, grasp = np.asarray(obs["robot0_eef_pos"], dtype=float), expert.grasp_point(obs)
+            above_top = eef[2] - (grasp[2] + params.grasp_depth)
+            steps.append((float(np.linalg.norm(eef[:2] - grasp[:2])), float(above_top), float(action[2])))
+            episode["descending"] += 1
+            if episode["descending"] <= 15:
+                action[0] = np.clip(action[0] + push, -1.0, 1.0)
+        return action
+
+    lengths = _run_episodes("libero_object", 0, init_states, params=params, on_step=push_while_descending)
+    return [n is not None for n in lengths], steps
 
 
 @pytest.mark.libero
