@@ -31,12 +31,12 @@ from bench_common import machine_line, run_and_report
 from bench_wrapper_overhead import set_env_defaults
 
 CAMERAS = ("agentview", "robot0_eye_in_hand")
-# name: (offsamples, buffer width, buffer height); None keeps LIBERO's value.
-VARIANTS: dict[str, tuple[int | None, int | None, int | None]] = {
-    "libero": (None, None, None),
-    "no_msaa": (0, None, None),
-    "small": (None, -1, -1),
-    "small_no_msaa": (0, -1, -1),
+# name: (multisampling, buffer the size of the cameras); otherwise LIBERO's own buffer settings.
+VARIANTS: dict[str, tuple[bool, bool]] = {
+    "libero": (True, False),
+    "no_msaa": (False, False),
+    "small": (True, True),
+    "small_no_msaa": (False, True),
 }
 
 
@@ -58,13 +58,15 @@ def build_env(image_size: int) -> Any:
     return env
 
 
-def use_variant(sim: Any, defaults: tuple[int, int, int], variant: tuple, image_size: int) -> None:
+def use_variant(
+    sim: Any, defaults: tuple[int, int, int], variant: tuple[bool, bool], image_size: int
+) -> None:
     """Rebuild the MuJoCo render context with a variant's offscreen buffer."""
-    samples, width, height = variant
-    quality, visual = sim.model.vis.quality, sim.model.vis.global_
-    quality.offsamples = defaults[0] if samples is None else samples
-    visual.offwidth = defaults[1] if width is None else image_size
-    visual.offheight = defaults[2] if height is None else image_size
+    multisampling, camera_sized = variant
+    samples, width, height = defaults
+    sim.model.vis.quality.offsamples = samples if multisampling else 0
+    sim.model.vis.global_.offwidth = image_size if camera_sized else width
+    sim.model.vis.global_.offheight = image_size if camera_sized else height
     context = sim._render_context_offscreen
     context.con.free()
     context._set_mujoco_context_and_buffers()
