@@ -41,7 +41,7 @@ def test_quickstart_runs_end_to_end_and_resumes(tmp_path, libero_assets, capsys)
     checkpoint = out / "train" / "checkpoints" / "last" / "pretrained_model"
     assert json.loads((checkpoint / "config.json").read_text())["action_space"] == "eef_target"
     assert "dsvla_eef_target_to_delta" in (checkpoint / "policy_postprocessor.json").read_text()
-    assert not (out / "data.part-d1").exists()
+    assert not list(out.glob("data.piece-*"))
     summary = json.loads((out / "report" / "summary.json").read_text())
     assert set(summary) == {"dsvla_tiny", "scripted_expert", "comparisons", "protocols"}
     for policy in (summary["dsvla_tiny"], summary["scripted_expert"]):
@@ -157,6 +157,54 @@ def test_demo_parts_reject_bad_levels_and_too_few_demos(demos, levels, message):
         demo_parts(demos, levels)
 
 
+def test_demo_pieces_cut_every_part_for_the_workers():
+    from lerobot_dsvla.tools.quickstart import DemoPiece, demo_parts, demo_pieces
+
+    parts = demo_parts(40, ["d1", "d2"])  # the default: 14, 13 and 13
+    none, d1, d2 = parts
+    assert demo_pieces(parts, 1) == [DemoPiece(p, 0, p.count) for p in parts]
+    assert demo_pieces(parts, 2) == [
+        DemoPiece(none, 0, 7),
+        DemoPiece(none, 7, 7),
+        DemoPiece(d1, 0, 7),
+        DemoPiece(d1, 7, 6),
+        DemoPiece(d2, 0, 7),
+        DemoPiece(d2, 7, 6),
+    ]
+    # A part of fewer episodes than workers gets one piece per episode; nothing is lost or repeated.
+    small = demo_parts(4, ["d1"])
+    pieces = demo_pieces(small, 3)
+    assert [(p.part.level, p.offset, p.count) for p in pieces] == [
+        ("none", 0, 1),
+        ("none", 1, 1),
+        ("d1", 0, 1),
+        ("d1", 1, 1),
+    ]
+    for jobs in (1, 2, 3, 5):
+        for part in parts:
+            of_part = [p for p in demo_pieces(parts, jobs) if p.part == part]
+            assert [p.offset for p in of_part] == list(
+                itertools.accumulate([0] + [p.count for p in of_part[:-1]])
+            )
+            assert sum(p.count for p in of_part) == part.count
+
+
+def test_demonstrations_may_not_reuse_held_out_initial_states(tmp_path, capsys):
+    from lerobot_dsvla.tools.quickstart import QuickstartConfig, check_initial_states
+
+    defaults = QuickstartConfig(output_dir=tmp_path)
+    check_initial_states(defaults.demos, defaults.eval_episodes)
+    check_initial_states(40, 10)  # all 50, no more
+    with pytest.raises(ValueError, match="need 51 initial states, but a LIBERO task has 50"):
+        check_initial_states(41, 10)
+
+    # The command line refuses before any stage runs or any folder is made.
+    out = tmp_path / "quickstart"
+    assert main(["--output-dir", str(out), "--demos", "40", "--eval-episodes", "20"]) == 2
+    assert "--demos 40 and --eval-episodes 20 need 60 initial states" in capsys.readouterr().err
+    assert not out.exists()
+
+
 def test_demo_perturb_records_one_part_per_level_and_merges_them(tmp_path, monkeypatch, capsys):
     """--demo-perturb reaches the recorder part by part (level, initial states, seeds), the parts are
     merged into data/, and a bad level stops the run before any stage."""
@@ -172,6 +220,7 @@ def test_demo_perturb_records_one_part_per_level_and_merges_them(tmp_path, monke
 
     def fake_record(suite, task_ids, output_dir, **kwargs):
         calls.append({"dir": output_dir, **kwargs})
+        Path(output_dir).mkdir(parents=True)
         return RecordSummary(
             n_saved=kwargs["episodes_per_task"], n_failed=0, root=output_dir, repo_id="r", wall_time_s=0.0
         )
@@ -194,10 +243,12 @@ def test_demo_perturb_records_one_part_per_level_and_merges_them(tmp_path, monke
         ("d1", 7, 1),
     ]
     assert [c["seed"] for c in calls] == [11_000, 11_002, 11_004]
+    assert [c["first_episode"] for c in calls] == [0, 0, 0]
     assert all(c["action_noise"] == 0.3 for c in calls)
     target, others, _ = merged[0]
-    assert target == out / "data" and others == [out / "data.part-d2", out / "data.part-d1"]
-    assert [c["dir"] for c in calls] == [target, *others]
+    assert target == out / "data" and others == [out / "data.piece-1", out / "data.piece-2"]
+    # Each piece records into its own folder; the first becomes data/ and the others merge into it.
+    assert [c["dir"] for c in calls] == [out / f"data.piece-{i}" for i in range(3)]
 
     assert main(["--output-dir", str(tmp_path / "bad"), "--demo-perturb", "d9"]) == 2
     assert "--demo-perturb takes distinct" in capsys.readouterr().err
@@ -257,3 +308,48 @@ def test_parts_recorded_at_once_equal_parts_recorded_in_turn(tmp_path, libero_as
                 np.stack([one[i][key].numpy() for i in range(len(one))]),
                 np.stack([two[i][key].numpy() for i in range(len(two))]),
             )
+
+
+@pytest.mark.libero
+def test_a_part_recorded_in_pieces_equals_the_part_recorded_whole(tmp_path, libero_assets):
+    """Pieces that continue the whole part's episode count (``first_episode``) from their own initial
+    states record its frames exactly: the noise, the perturbation and the scene depend only on the
+    seeds and the initial state, not on the episodes recorded before in the same env."""
+    import numpy as np
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    from lerobot_dsvla.tools.quickstart import record_parts
+
+    common = {
+        "suite": "libero_object",
+        "task_ids": [0],
+        "image_size": 32,
+        "assets_dir": str(libero_assets),
+        "max_steps": 24,
+        "keep_failed": True,
+        "hard_reset": False,
+        "action_noise": 0.3,
+        "perturb": "d1",
+        "seed": 11,
+        "progress": False,
+    }
+    whole = {**common, "output_dir": tmp_path / "whole", "episodes_per_task": 3, "start_init_state": 5}
+    pieces = [
+        {**common, "output_dir": tmp_path / "p0", "episodes_per_task": 2, "start_init_state": 5},
+        {**common, "output_dir": tmp_path / "p1", "episodes_per_task": 1, "start_init_state": 7,
+         "first_episode": 2},
+    ]  # fmt: skip
+    (whole_summary,) = record_parts([whole], jobs=1, torch_threads=1)
+    piece_summaries = record_parts(pieces, jobs=1, torch_threads=1)
+
+    def frames(root: Path, key: str) -> np.ndarray:
+        dataset = LeRobotDataset("local/dsvla_libero_expert", root=root)
+        return np.stack([dataset[i][key].numpy() for i in range(len(dataset))])
+
+    assert whole_summary.n_saved == 3 and [s.n_saved for s in piece_summaries] == [2, 1]
+    for key in ("action", "observation.state", "observation.images.image"):
+        in_pieces = np.concatenate([frames(s.root, key) for s in piece_summaries])
+        np.testing.assert_array_equal(frames(whole_summary.root, key), in_pieces)
+    # The third episode differs from the second (the seeds do move on), so the test can fail.
+    states = frames(whole_summary.root, "observation.state")
+    assert not np.array_equal(states[24:48], states[48:72])

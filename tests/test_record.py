@@ -325,9 +325,10 @@ def test_noise_correlation_must_be_below_one(tmp_path: Path, capsys: pytest.Capt
         ({"expert_share": 1.5, "policy_path": "x"}, "expert_share must be a probability in [0, 1]"),
         ({"expert_share": 0.5}, "apply only when a policy drives: pass policy_path"),
         ({"policy_overrides": {"n_action_steps": 1}}, "apply only when a policy drives"),
+        ({"first_episode": -1}, "first_episode must be >= 0, got -1"),
     ],
 )
-def test_policy_options_are_checked_before_recording(tmp_path: Path, kwargs, message) -> None:
+def test_bad_options_are_refused_before_recording(tmp_path: Path, kwargs, message) -> None:
     with pytest.raises(ValueError, match=message.replace("[", r"\[").replace("]", r"\]")):
         record_dataset("libero_object", [0], tmp_path / "ds", **kwargs)
     assert not (tmp_path / "ds").exists()

@@ -48,6 +48,8 @@ logger = logging.getLogger(__name__)
 TINY_CPU_POLICY: dict[str, Any] = tiny_cpu_policy()
 
 DONE_MARKER = ".complete.json"
+# Every LIBERO task ships 50 initial states (its `.pruned_init` file).
+LIBERO_INIT_STATES = 50
 
 # How a policy trained on end-effector targets executes them: every step, the temporal ensemble of
 # the chunks that cover it (LeRobot ACT's coefficient).
@@ -137,6 +139,59 @@ def demo_parts(demos: int, perturb_levels: Sequence[str]) -> list[DemoPart]:
         parts.append(DemoPart(level, first, count))
         first += count
     return parts
+
+
+@dataclass(frozen=True)
+class DemoPiece:
+    """A run of consecutive episodes of one part, ``count`` of them from its ``offset``-th on, that
+    one worker records."""
+
+    part: DemoPart
+    offset: int
+    count: int
+
+
+def demo_pieces(parts: Sequence[DemoPart], jobs: int) -> list[DemoPiece]:
+    """Cut every part into ``jobs`` consecutive pieces, as even as possible, for ``jobs`` workers.
+
+    Three parts on two workers would otherwise leave one core idle while the third part records.
+    A piece records exactly its episodes of the whole part (``record_dataset``'s ``first_episode``),
+    so the demonstrations do not depend on ``jobs``.
+
+    Args:
+        parts: The parts (:func:`demo_parts`).
+        jobs: Workers recording at once (1: one piece per part).
+
+    Returns:
+        The pieces in recording order: by part, then by episode.
+    """
+    pieces = []
+    for part in parts:
+        n_pieces = max(1, min(jobs, part.count))
+        base, extra = divmod(part.count, n_pieces)
+        offset = 0
+        for index in range(n_pieces):
+            count = base + (1 if index < extra else 0)
+            pieces.append(DemoPiece(part, offset, count))
+            offset += count
+    return pieces
+
+
+def check_initial_states(demos: int, eval_episodes: int, available: int = LIBERO_INIT_STATES) -> None:
+    """Fail unless the held-out episodes and the demonstrations fit the task's initial states apart.
+
+    The evaluation takes the first ``eval_episodes`` initial states and the demonstrations the
+    ``demos`` after them; past the last state the recorder would wrap around to the held-out ones.
+
+    Raises:
+        ValueError: ``demos + eval_episodes`` exceeds ``available``.
+    """
+    if demos + eval_episodes > available:
+        raise ValueError(
+            f"--demos {demos} and --eval-episodes {eval_episodes} need {demos + eval_episodes} initial "
+            f"states, but a LIBERO task has {available}: the demonstrations would reuse held-out ones. "
+            f"Lower --demos or --eval-episodes so that they add up to at most {available}."
+        )
 
 
 def stage_done(folder: Path) -> bool:
@@ -281,7 +336,7 @@ def console_script(name: str) -> str:
 
 
 def _record_part(request: dict[str, Any], torch_threads: int) -> Any:
-    """Record one share of the demonstrations (runs in a worker process when parts run at once)."""
+    """Record one piece of the demonstrations (runs in a worker process when pieces run at once)."""
     import torch
 
     from lerobot_dsvla.tools.record import record_dataset
@@ -289,7 +344,8 @@ def _record_part(request: dict[str, Any], torch_threads: int) -> Any:
     torch.set_num_threads(torch_threads)
     summary = record_dataset(**request)
     print(
-        f"[data] {request.get('perturb', 'none')}: {summary.n_saved} saved, {summary.n_failed} failed "
+        f"[data] {request.get('perturb', 'none')}, initial states {request.get('start_init_state', 0)}+: "
+        f"{summary.n_saved} saved, {summary.n_failed} failed "
         f"({summary.wall_time_s:.0f} s)",
         flush=True,
     )
@@ -297,14 +353,14 @@ def _record_part(request: dict[str, Any], torch_threads: int) -> Any:
 
 
 def record_parts(requests: Sequence[dict[str, Any]], jobs: int, torch_threads: int) -> list[Any]:
-    """Record the demonstration parts, ``jobs`` at once, and return their summaries in order.
+    """Record the demonstration pieces, ``jobs`` at once, and return their summaries in order.
 
-    Each part has its own initial states and seeds, so the data are the same however many run at once;
-    on a CPU the simulator's rendering is the cost, and one process keeps one core busy.
+    Each piece has its own initial states and seeds, so the data are the same however many run at
+    once; on a CPU the simulator's rendering is the cost, and one process keeps one core busy.
 
     Args:
-        requests: ``record_dataset`` keyword arguments, one dict per part.
-        jobs: Parts recorded at once (1: in this process, in order).
+        requests: ``record_dataset`` keyword arguments, one dict per piece.
+        jobs: Pieces recorded at once (1: in this process, in order).
         torch_threads: Torch threads of each worker.
 
     Returns:
@@ -333,6 +389,7 @@ def run_quickstart(config: QuickstartConfig) -> dict[str, float]:
 
     dirs = config.stage_dirs
     parts = demo_parts(config.demos, config.demo_perturb)  # checked before any stage runs
+    check_initial_states(config.demos, config.eval_episodes)
     expert_params = ExpertParams(
         grasp_lead=config.demo_grasp_lead,
         release_lead=config.demo_release_lead,
@@ -362,27 +419,27 @@ def run_quickstart(config: QuickstartConfig) -> dict[str, float]:
     if stage("data"):
         start = time.perf_counter()
         data = dirs["data"]
-        if data.exists():
-            shutil.rmtree(data)
-        part_dirs = [data] + [data.with_name(f"{data.name}.part-{part.level}") for part in parts[1:]]
-        for folder in part_dirs:
+        for folder in [data, *data.parent.glob(f"{data.name}.piece-*")]:
             if folder.exists():
                 shutil.rmtree(folder)
-        jobs = max(1, min(config.eval_jobs, len(parts)))
+        jobs = max(1, config.eval_jobs)
+        pieces = demo_pieces(parts, jobs)
+        piece_dirs = [data.with_name(f"{data.name}.piece-{index}") for index in range(len(pieces))]
         requests = [
             # Demonstrations come from initial states after the ones the evaluation uses (0..n-1);
-            # episode i of the whole recording resets with seed + 10_000 + i whatever its part.
+            # episode i of the whole recording resets with seed + 10_000 + i whatever its part or piece.
             {
                 "suite": config.suite,
                 "task_ids": [config.task_id],
                 "output_dir": folder,
-                "episodes_per_task": part.count,
-                "start_init_state": config.eval_episodes + part.first_state,
+                "episodes_per_task": piece.count,
+                "start_init_state": config.eval_episodes + piece.part.first_state + piece.offset,
+                "first_episode": piece.offset,
                 "image_size": config.image_size,
                 "repo_id": "local/dsvla_quickstart",
                 "assets_dir": config.assets_dir,
-                "seed": config.seed + 10_000 + part.first_state,
-                "perturb": part.level,
+                "seed": config.seed + 10_000 + piece.part.first_state,
+                "perturb": piece.part.level,
                 "action_noise": config.demo_noise,
                 "action_noise_correlation": config.demo_noise_correlation,
                 # LIBERO's fixed initial states make a soft reset equivalent and skip rebuilding the scene.
@@ -391,20 +448,24 @@ def run_quickstart(config: QuickstartConfig) -> dict[str, float]:
                 "expert_params": expert_params,
                 "progress": jobs == 1,
             }
-            for part, folder in zip(parts, part_dirs, strict=True)
+            for piece, folder in zip(pieces, piece_dirs, strict=True)
         ]
         summaries = record_parts(requests, jobs, config.torch_threads)
-        saved = failed = 0
-        for part, summary in zip(parts, summaries, strict=True):
-            if summary.n_saved == 0:
+        for part in parts:
+            of_part = [sm for pc, sm in zip(pieces, summaries, strict=True) if pc.part == part]
+            if sum(sm.n_saved for sm in of_part) == 0:
                 raise RuntimeError(
-                    f"no {part.level} demonstration succeeded ({summary.n_failed} expert episodes failed); "
-                    "the expert cannot record this part, so leave its level out of --demo-perturb."
+                    f"no {part.level} demonstration succeeded ({sum(sm.n_failed for sm in of_part)} expert "
+                    "episodes failed); the expert cannot record this part, so leave its level out of "
+                    "--demo-perturb."
                 )
-            saved += summary.n_saved
-            failed += summary.n_failed
-        if len(part_dirs) > 1:
-            merge_datasets_into(data, part_dirs[1:], repo_id="local/dsvla_quickstart")
+        saved = sum(sm.n_saved for sm in summaries)
+        failed = sum(sm.n_failed for sm in summaries)
+        # A piece without a successful episode leaves no dataset; the rest merge in recording order.
+        recorded = [folder for folder, sm in zip(piece_dirs, summaries, strict=True) if sm.n_saved > 0]
+        recorded[0].rename(data)
+        if len(recorded) > 1:
+            merge_datasets_into(data, recorded[1:], repo_id="local/dsvla_quickstart")
         timings["data"] = time.perf_counter() - start
         mark_stage_done(
             data,
@@ -607,7 +668,8 @@ def build_parser() -> argparse.ArgumentParser:
         type=int,
         default=defaults.eval_jobs,
         help=(
-            f"Demonstration parts recorded, and benchmark cells evaluated, at once (default "
+            f"Recording workers (each part of the demonstrations is cut into as many pieces) and benchmark "
+            f"cells evaluated at once (default "
             f"{defaults.eval_jobs}: up to 2 CPU cores)."
         ),
     )

@@ -195,6 +195,7 @@ def record_dataset(
     *,
     episodes_per_task: int = 1,
     start_init_state: int = 0,
+    first_episode: int = 0,
     image_size: int = 128,
     repo_id: str = DEFAULT_REPO_ID,
     perturb: str = "none",
@@ -229,6 +230,11 @@ def record_dataset(
             one episode was saved: a failed or interrupted run leaves an old dataset as it was.
         episodes_per_task: Episodes attempted per task, from consecutive fixed initial states.
         start_init_state: Index of the first initial state (wraps around the task's 50).
+        first_episode: Where this recording starts in a longer one that it is a piece of: episode
+            ``k`` resets with ``seed + first_episode + k`` (the noise and perturbation generators are
+            keyed by ``seed`` and that reset seed), so consecutive pieces, each with the whole's
+            ``seed``, its own ``first_episode`` and ``start_init_state`` moved on by as much, record
+            exactly the episodes of the whole (of one task).
         image_size: Height and width of both cameras.
         repo_id: Repo id stored in the dataset metadata.
         perturb: Action-perturbation level applied to executed actions (one of
@@ -299,6 +305,8 @@ def record_dataset(
         raise ValueError(f"max_steps must be >= 1 policy step, got {max_steps}.")
     if start_init_state < 0:
         raise ValueError(f"start_init_state must be >= 0, got {start_init_state}.")
+    if first_episode < 0:
+        raise ValueError(f"first_episode must be >= 0, got {first_episode}.")
     if not np.isfinite(expert_share) or not 0 <= expert_share <= 1:
         raise ValueError(f"expert_share must be a probability in [0, 1], got {expert_share!r}.")
     if policy_path is None and (expert_share != 0 or policy_overrides):
@@ -353,7 +361,7 @@ def record_dataset(
     root.parent.mkdir(parents=True, exist_ok=True)
     if staging.exists():
         shutil.rmtree(staging)
-    episode_counter = 0
+    episode_counter = first_episode
     bar = tqdm(total=len(task_ids) * episodes_per_task, desc="episodes", unit="ep", disable=not progress)
     finished = False
     try:
