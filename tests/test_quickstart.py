@@ -19,10 +19,12 @@ def test_quickstart_runs_end_to_end_and_resumes(tmp_path, libero_assets, capsys)
     args = [
         "--output-dir", str(out), "--demos", "2", "--demo-perturb", "d1", "--train-steps", "4",
         "--batch-size", "4", "--eval-episodes", "1", "--episode-length", "48",
-        "--assets-dir", str(libero_assets),
+        "--assets-dir", str(libero_assets), "--eval-jobs", "2",
     ]  # fmt: skip
     assert main(args) == 0
     printed = capsys.readouterr().out
+    # With two jobs the expert's cells start beside lerobot-train (those left when it ends run after).
+    assert "[train] the scripted expert's benchmark cells run beside it" in printed
     assert str(out / "report" / "report.md") in printed
     for stage in ("backbone", "data", "train", "benchmark", "report"):
         assert (out / stage / ".complete.json").is_file(), stage
@@ -155,6 +157,34 @@ def test_demo_parts_reject_bad_levels_and_too_few_demos(demos, levels, message):
 
     with pytest.raises(ValueError, match=message):
         demo_parts(demos, levels)
+
+
+def test_levels_in_background_stop_after_the_running_level_and_keep_the_error():
+    import threading
+
+    from lerobot_dsvla.tools.quickstart import LevelsInBackground
+
+    started, release, ran = threading.Event(), threading.Event(), []
+
+    def slow_level(level: str) -> None:
+        ran.append(level)
+        started.set()
+        assert release.wait(10)
+
+    background = LevelsInBackground(slow_level, ["none", "d1", "d2"]).start()
+    assert started.wait(10)
+    background.stop()  # while "none" runs: it finishes, nothing else starts
+    release.set()
+    background.join()
+    assert ran == ["none"] and background.done == ["none"] and background.error is None
+
+    def failing_level(level: str) -> None:
+        if level == "d1":
+            raise RuntimeError("cell d1 failed")
+
+    background = LevelsInBackground(failing_level, ["none", "d1", "d2"]).start()
+    background.join()
+    assert background.done == ["none"] and str(background.error) == "cell d1 failed"
 
 
 def test_demo_pieces_cut_every_part_for_the_workers():

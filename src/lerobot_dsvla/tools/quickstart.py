@@ -29,8 +29,9 @@ import os
 import shutil
 import subprocess
 import sys
+import threading
 import time
-from collections.abc import Iterator, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from contextlib import contextmanager
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -377,6 +378,48 @@ def record_parts(requests: Sequence[dict[str, Any]], jobs: int, torch_threads: i
         return [future.result() for future in futures]
 
 
+class LevelsInBackground:
+    """Run ``run_level(level)`` for each level in turn in a thread, until asked to stop.
+
+    The quickstart evaluates the scripted expert this way while ``lerobot-train`` runs: training
+    keeps one core busy and the expert needs no checkpoint, so on two cores its reference cells
+    cost no wall time. :meth:`stop` lets the running level finish and starts no other; the levels
+    left over (and any that failed, with :attr:`error` set) are run again later, where the benchmark's
+    complete cells are skipped.
+    """
+
+    def __init__(self, run_level: Callable[[str], Any], levels: Sequence[str]) -> None:
+        self._run_level = run_level
+        self._levels = list(levels)
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, name="quickstart-expert", daemon=True)
+        self.done: list[str] = []
+        self.error: BaseException | None = None
+
+    def _run(self) -> None:
+        for level in self._levels:
+            if self._stop.is_set():
+                return
+            try:
+                self._run_level(level)
+            except BaseException as err:  # noqa: BLE001  (reported by the caller, cells rerun later)
+                self.error = err
+                return
+            self.done.append(level)
+
+    def start(self) -> LevelsInBackground:
+        self._thread.start()
+        return self
+
+    def stop(self) -> None:
+        """Start no further level (the running one finishes)."""
+        self._stop.set()
+
+    def join(self) -> None:
+        """Wait for the running level, if any."""
+        self._thread.join()
+
+
 def run_quickstart(config: QuickstartConfig) -> dict[str, float]:
     """Run (or resume) every stage.
 
@@ -478,57 +521,87 @@ def run_quickstart(config: QuickstartConfig) -> dict[str, float]:
         )
         print(f"[data] {saved} demonstrations saved, {failed} failed expert episodes dropped")
 
-    train_dir = dirs["train"]
-    if stage("train"):
-        start = time.perf_counter()
-        if train_dir.exists():
-            shutil.rmtree(train_dir)
-        train_dir.parent.mkdir(parents=True, exist_ok=True)
-        log = config.output_dir / "train.log"
-        run_logged(
-            [
-                console_script("lerobot-train"),
-                *train_arguments(config, dirs["backbone"], dirs["data"], train_dir),
-            ],
-            log,
-            env,
-        )
-        timings["train"] = time.perf_counter() - start
-        mark_stage_done(train_dir, wall_s=timings["train"], log=str(log))
-    checkpoint = train_dir / "checkpoints" / "last" / "pretrained_model"
+    checkpoint = dirs["train"] / "checkpoints" / "last" / "pretrained_model"
 
-    if stage("benchmark"):
-        start = time.perf_counter()
-        # The policy on every held-out episode; the scripted expert, a reference that re-plans from
-        # privileged state, on the first `expert_episodes` of them (the same ones: paired).
-        runs = [([PolicySpec("dsvla_tiny", str(checkpoint))], config.eval_episodes)]
-        if config.include_expert:
-            runs.append(
-                ([PolicySpec("scripted_expert", "expert")], min(config.expert_episodes, config.eval_episodes))
+    def benchmark(policy: PolicySpec, n_episodes: int, levels: Sequence[str], jobs: int) -> None:
+        run_benchmark(
+            BenchmarkConfig(
+                policies=[policy],
+                suites=[config.suite],
+                levels=list(levels),
+                output_dir=dirs["benchmark"],
+                n_episodes=n_episodes,
+                task_ids=[config.task_id],
+                image_size=config.image_size,
+                episode_length=config.episode_length,
+                device="cpu",
+                seed=config.seed,
+                assets_dir=config.assets_dir,
+                record_dynamics=True,
+                extra_eval_args=["--env.hard_reset=false"],
+                jobs=jobs,
             )
-        dirs["benchmark"].mkdir(parents=True, exist_ok=True)
-        with environment(env):
-            for policies, n_episodes in runs:
-                run_benchmark(
-                    BenchmarkConfig(
-                        policies=policies,
-                        suites=[config.suite],
-                        levels=list(config.levels),
-                        output_dir=dirs["benchmark"],
-                        n_episodes=n_episodes,
-                        task_ids=[config.task_id],
-                        image_size=config.image_size,
-                        episode_length=config.episode_length,
-                        device="cpu",
-                        seed=config.seed,
-                        assets_dir=config.assets_dir,
-                        record_dynamics=True,
-                        extra_eval_args=["--env.hard_reset=false"],
-                        jobs=config.eval_jobs,
-                    )
+        )
+
+    # The policy on every held-out episode; the scripted expert, a reference that re-plans from
+    # privileged state, on the first `expert_episodes` of them (the same ones: paired).
+    expert = PolicySpec("scripted_expert", "expert")
+    expert_episodes = min(config.expert_episodes, config.eval_episodes)
+    expert_ahead: LevelsInBackground | None = None
+    with environment(env):  # the benchmark's cells inherit it
+        train_dir = dirs["train"]
+        if stage("train"):
+            start = time.perf_counter()
+            if train_dir.exists():
+                shutil.rmtree(train_dir)
+            train_dir.parent.mkdir(parents=True, exist_ok=True)
+            if config.include_expert and config.eval_jobs >= 2 and not stage_done(dirs["benchmark"]):
+                dirs["benchmark"].mkdir(parents=True, exist_ok=True)
+                expert_ahead = LevelsInBackground(
+                    lambda level: benchmark(expert, expert_episodes, [level], jobs=1), config.levels
+                ).start()
+                print("[train] the scripted expert's benchmark cells run beside it", flush=True)
+            log = config.output_dir / "train.log"
+            try:
+                run_logged(
+                    [
+                        console_script("lerobot-train"),
+                        *train_arguments(config, dirs["backbone"], dirs["data"], train_dir),
+                    ],
+                    log,
+                    env,
                 )
-        timings["benchmark"] = time.perf_counter() - start
-        mark_stage_done(dirs["benchmark"], wall_s=timings["benchmark"])
+            except BaseException:
+                if expert_ahead is not None:  # leave no cell running behind a failed quickstart
+                    expert_ahead.stop()
+                    expert_ahead.join()
+                raise
+            if expert_ahead is not None:
+                expert_ahead.stop()  # what is left runs with the policy's cells
+            timings["train"] = time.perf_counter() - start
+            mark_stage_done(train_dir, wall_s=timings["train"], log=str(log))
+
+        if stage("benchmark"):
+            start = time.perf_counter()
+            dirs["benchmark"].mkdir(parents=True, exist_ok=True)
+            try:
+                benchmark(
+                    PolicySpec("dsvla_tiny", str(checkpoint)),
+                    config.eval_episodes,
+                    config.levels,
+                    config.eval_jobs,
+                )
+            finally:
+                if expert_ahead is not None:
+                    expert_ahead.join()
+            if expert_ahead is not None and expert_ahead.error is not None:
+                logger.warning(
+                    "The expert's cells beside training failed (%s); they run again now.", expert_ahead.error
+                )
+            if config.include_expert:  # what ran beside training is complete and skipped
+                benchmark(expert, expert_episodes, config.levels, config.eval_jobs)
+            timings["benchmark"] = time.perf_counter() - start
+            mark_stage_done(dirs["benchmark"], wall_s=timings["benchmark"])
 
     if stage("report"):
         from lerobot_dsvla.analysis.report import main as report_main
