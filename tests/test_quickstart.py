@@ -187,13 +187,13 @@ def test_levels_in_background_stop_after_the_running_level_and_keep_the_error():
     assert background.done == ["none"] and str(background.error) == "cell d1 failed"
 
 
-def test_demo_pieces_cut_every_part_for_the_workers():
-    from lerobot_dsvla.tools.quickstart import DemoPiece, demo_parts, demo_pieces
+def test_demo_pieces_cut_every_part_in_two_whatever_the_workers():
+    from lerobot_dsvla.tools.quickstart import PIECES_PER_PART, DemoPiece, demo_parts, demo_pieces
 
     parts = demo_parts(40, ["d1", "d2"])  # the default: 14, 13 and 13
     none, d1, d2 = parts
-    assert demo_pieces(parts, 1) == [DemoPiece(p, 0, p.count) for p in parts]
-    assert demo_pieces(parts, 2) == [
+    assert PIECES_PER_PART == 2
+    assert demo_pieces(parts) == [
         DemoPiece(none, 0, 7),
         DemoPiece(none, 7, 7),
         DemoPiece(d1, 0, 7),
@@ -201,36 +201,35 @@ def test_demo_pieces_cut_every_part_for_the_workers():
         DemoPiece(d2, 0, 7),
         DemoPiece(d2, 7, 6),
     ]
-    # A part of fewer episodes than workers gets one piece per episode; nothing is lost or repeated.
+    assert demo_pieces(parts, 1) == [DemoPiece(p, 0, p.count) for p in parts]
+    # A part of fewer episodes than pieces gets one piece per episode; nothing is lost or repeated.
     small = demo_parts(4, ["d1"])
-    pieces = demo_pieces(small, 3)
-    assert [(p.part.level, p.offset, p.count) for p in pieces] == [
+    assert [(p.part.level, p.offset, p.count) for p in demo_pieces(small, 3)] == [
         ("none", 0, 1),
         ("none", 1, 1),
         ("d1", 0, 1),
         ("d1", 1, 1),
     ]
-    for jobs in (1, 2, 3, 5):
+    for pieces_per_part in (1, 2, 3, 5):
         for part in parts:
-            of_part = [p for p in demo_pieces(parts, jobs) if p.part == part]
-            assert [p.offset for p in of_part] == list(
-                itertools.accumulate([0] + [p.count for p in of_part[:-1]])
-            )
-            assert sum(p.count for p in of_part) == part.count
+            of_part = [p for p in demo_pieces(parts, pieces_per_part) if p.part == part]
+            counts = [p.count for p in of_part]
+            assert [p.offset for p in of_part] == list(itertools.accumulate([0, *counts[:-1]]))
+            assert sum(counts) == part.count and max(counts) - min(counts) <= 1
 
 
 def test_demonstrations_may_not_reuse_held_out_initial_states(tmp_path, capsys):
     from lerobot_dsvla.tools.quickstart import QuickstartConfig, check_initial_states
 
     defaults = QuickstartConfig(output_dir=tmp_path)
-    check_initial_states(defaults.demos, defaults.eval_episodes)
-    check_initial_states(40, 10)  # all 50, no more
+    check_initial_states(defaults.demos, defaults.eval_episodes)  # the default uses all 50, no more
+    assert defaults.demos + defaults.eval_episodes == 50
     with pytest.raises(ValueError, match="need 51 initial states, but a LIBERO task has 50"):
         check_initial_states(41, 10)
 
     # The command line refuses before any stage runs or any folder is made.
     out = tmp_path / "quickstart"
-    assert main(["--output-dir", str(out), "--demos", "40", "--eval-episodes", "20"]) == 2
+    assert main(["--output-dir", str(out), "--eval-episodes", "20"]) == 2
     assert "--demos 40 and --eval-episodes 20 need 60 initial states" in capsys.readouterr().err
     assert not out.exists()
 
@@ -264,21 +263,25 @@ def test_demo_perturb_records_one_part_per_level_and_merges_them(tmp_path, monke
     monkeypatch.setattr(tiny_backbone, "write_tiny_backbone", lambda folder: None)
     out = tmp_path / "qs"
     argv = ["--output-dir", str(out), "--demos", "5", "--eval-episodes", "3", "--demo-perturb", "d2,d1"]
-    argv += ["--eval-jobs", "1"]  # parts recorded in this process, where the fake recorder is
+    argv += ["--eval-jobs", "1"]  # pieces recorded in this process, where the fake recorder is
     with pytest.raises(StopAfterMergeError):
         main(argv)
+    # Parts none (2), d2 (2) and d1 (1), each in pieces of one episode here, from disjoint states.
     assert [(c["perturb"], c["start_init_state"], c["episodes_per_task"]) for c in calls] == [
-        ("none", 3, 2),
-        ("d2", 5, 2),
+        ("none", 3, 1),
+        ("none", 4, 1),
+        ("d2", 5, 1),
+        ("d2", 6, 1),
         ("d1", 7, 1),
     ]
-    assert [c["seed"] for c in calls] == [11_000, 11_002, 11_004]
-    assert [c["first_episode"] for c in calls] == [0, 0, 0]
+    # A piece keeps its part's seed and continues its episode count: episode i resets with 11_000 + i.
+    assert [c["seed"] for c in calls] == [11_000, 11_000, 11_002, 11_002, 11_004]
+    assert [c["first_episode"] for c in calls] == [0, 1, 0, 1, 0]
     assert all(c["action_noise"] == 0.3 for c in calls)
-    target, others, _ = merged[0]
-    assert target == out / "data" and others == [out / "data.piece-1", out / "data.piece-2"]
     # Each piece records into its own folder; the first becomes data/ and the others merge into it.
-    assert [c["dir"] for c in calls] == [out / f"data.piece-{i}" for i in range(3)]
+    assert [c["dir"] for c in calls] == [out / f"data.piece-{i}" for i in range(5)]
+    target, others, _ = merged[0]
+    assert target == out / "data" and others == [out / f"data.piece-{i}" for i in range(1, 5)]
 
     assert main(["--output-dir", str(tmp_path / "bad"), "--demo-perturb", "d9"]) == 2
     assert "--demo-perturb takes distinct" in capsys.readouterr().err
@@ -288,8 +291,8 @@ def test_demo_perturb_records_one_part_per_level_and_merges_them(tmp_path, monke
 @pytest.mark.slow
 @pytest.mark.libero
 def test_the_default_recipe_succeeds_clean(tmp_path, libero_assets):
-    """The README's recipe at full size (20 demonstrations, 2000 steps, 10 held-out episodes), clean
-    only and without the expert's row: the tiny DS-VLA must succeed at least once. About 25 min on
+    """The README's recipe at full size (40 demonstrations, 2000 steps, 10 held-out episodes), clean
+    only and without the expert's row: the tiny DS-VLA must succeed at least once. About 22 min on
     2 CPU cores; the README states the range it lands in over three seeds."""
     out = tmp_path / "quickstart"
     args = ["--output-dir", str(out), "--levels", "none", "--no-expert", "--assets-dir", str(libero_assets)]
@@ -343,8 +346,9 @@ def test_parts_recorded_at_once_equal_parts_recorded_in_turn(tmp_path, libero_as
 @pytest.mark.libero
 def test_a_part_recorded_in_pieces_equals_the_part_recorded_whole(tmp_path, libero_assets):
     """Pieces that continue the whole part's episode count (``first_episode``) from their own initial
-    states record its frames exactly: the noise, the perturbation and the scene depend only on the
-    seeds and the initial state, not on the episodes recorded before in the same env."""
+    states reset with its seeds: with episodes short enough to leave the scene as it was, they record
+    its frames exactly. (After a whole pick-and-place a soft reset leaves the next first frame up to
+    0.2 mm off a fresh env's, which is why the quickstart's cut is fixed.)"""
     import numpy as np
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 

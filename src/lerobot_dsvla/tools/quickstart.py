@@ -10,7 +10,7 @@ Stages, each in its own folder under ``--output-dir`` and skipped when already c
    expert descends inside a cone over the object and aims 2 cm through its grasp and release
    points, so the labels line the fingers up before the object's top and then drive through;
 3. ``train/``     DS-VLA trained on them with ``lerobot-train``, executing each step as the temporal
-   ensemble of its chunks;
+   ensemble of its chunks; the expert's benchmark cells run beside it on the core it leaves free;
 4. ``benchmark/`` ``lerobot-dsvla-benchmark``: the trained policy and the expert, clean and under
    d1-d3, through ``lerobot-eval`` on the ``libero_perturbed`` env;
 5. ``report/``    ``lerobot-dsvla-report``: tables, ``summary.json`` and plots.
@@ -50,6 +50,8 @@ TINY_CPU_POLICY: dict[str, Any] = tiny_cpu_policy()
 
 DONE_MARKER = ".complete.json"
 # Every LIBERO task ships 50 initial states (its `.pruned_init` file).
+# Two pieces of each part keep two recording workers busy to the end (see demo_pieces).
+PIECES_PER_PART = 2
 LIBERO_INIT_STATES = 50
 
 # How a policy trained on end-effector targets executes them: every step, the temporal ensemble of
@@ -59,12 +61,12 @@ EEF_TARGET_EXECUTION: dict[str, Any] = {"n_action_steps": 1, "temporal_ensemble_
 
 @dataclass
 class QuickstartConfig:
-    """Sizes and recipe of the quickstart; the defaults take about half an hour on 2 CPU cores."""
+    """Sizes and recipe of the quickstart; the defaults take about 30 minutes on 2 CPU cores."""
 
     output_dir: Path
     suite: str = "libero_object"
     task_id: int = 0
-    demos: int = 20
+    demos: int = 40
     demo_noise: float = 0.3
     demo_noise_correlation: float = 0.0
     demo_perturb: list[str] = field(default_factory=lambda: ["d1", "d2"])
@@ -152,23 +154,25 @@ class DemoPiece:
     count: int
 
 
-def demo_pieces(parts: Sequence[DemoPart], jobs: int) -> list[DemoPiece]:
-    """Cut every part into ``jobs`` consecutive pieces, as even as possible, for ``jobs`` workers.
+def demo_pieces(parts: Sequence[DemoPart], pieces_per_part: int = PIECES_PER_PART) -> list[DemoPiece]:
+    """Cut every part into ``pieces_per_part`` consecutive pieces, as even as possible.
 
     Three parts on two workers would otherwise leave one core idle while the third part records.
-    A piece records exactly its episodes of the whole part (``record_dataset``'s ``first_episode``),
-    so the demonstrations do not depend on ``jobs``.
+    A piece continues its part's reset seeds (``record_dataset``'s ``first_episode``) in an env of
+    its own. The cut is fixed, not set by the number of workers: a soft reset after a whole episode
+    does not quite restore a fresh env (the first frame can differ by 0.2 mm), so only a fixed cut
+    keeps the demonstrations the same on every number of cores.
 
     Args:
         parts: The parts (:func:`demo_parts`).
-        jobs: Workers recording at once (1: one piece per part).
+        pieces_per_part: Pieces of each part (a part of fewer episodes gets one per episode).
 
     Returns:
         The pieces in recording order: by part, then by episode.
     """
     pieces = []
     for part in parts:
-        n_pieces = max(1, min(jobs, part.count))
+        n_pieces = max(1, min(pieces_per_part, part.count))
         base, extra = divmod(part.count, n_pieces)
         offset = 0
         for index in range(n_pieces):
@@ -465,8 +469,8 @@ def run_quickstart(config: QuickstartConfig) -> dict[str, float]:
         for folder in [data, *data.parent.glob(f"{data.name}.piece-*")]:
             if folder.exists():
                 shutil.rmtree(folder)
-        jobs = max(1, config.eval_jobs)
-        pieces = demo_pieces(parts, jobs)
+        pieces = demo_pieces(parts)
+        jobs = max(1, min(config.eval_jobs, len(pieces)))
         piece_dirs = [data.with_name(f"{data.name}.piece-{index}") for index in range(len(pieces))]
         requests = [
             # Demonstrations come from initial states after the ones the evaluation uses (0..n-1);
@@ -485,7 +489,7 @@ def run_quickstart(config: QuickstartConfig) -> dict[str, float]:
                 "perturb": piece.part.level,
                 "action_noise": config.demo_noise,
                 "action_noise_correlation": config.demo_noise_correlation,
-                # LIBERO's fixed initial states make a soft reset equivalent and skip rebuilding the scene.
+                # A soft reset skips rebuilding the scene (nearly a fresh env: see demo_pieces).
                 "hard_reset": False,
                 "action_space": config.action_space,
                 "expert_params": expert_params,
@@ -741,9 +745,8 @@ def build_parser() -> argparse.ArgumentParser:
         type=int,
         default=defaults.eval_jobs,
         help=(
-            f"Recording workers (each part of the demonstrations is cut into as many pieces) and benchmark "
-            f"cells evaluated at once (default "
-            f"{defaults.eval_jobs}: up to 2 CPU cores)."
+            f"Demonstration pieces recorded, and benchmark cells evaluated, at once (default "
+            f"{defaults.eval_jobs}: up to 2 CPU cores); the demonstrations do not depend on it."
         ),
     )
     parser.add_argument("--assets-dir", default=None, help="Local LIBERO assets folder.")
