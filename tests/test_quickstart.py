@@ -13,6 +13,23 @@ from lerobot_dsvla.tools.quickstart import main
 LEVELS = ["none", "d1", "d2", "d3"]
 
 
+def short_recording(libero_assets: Path, **fields) -> dict:
+    """``record_dataset`` arguments for a few 24-step, 32 px, noise-injected episodes of
+    ``libero_object`` task 0 on soft resets, kept even if they fail; ``fields`` add or replace."""
+    return {
+        "suite": "libero_object",
+        "task_ids": [0],
+        "image_size": 32,
+        "assets_dir": str(libero_assets),
+        "max_steps": 24,
+        "keep_failed": True,
+        "hard_reset": False,
+        "action_noise": 0.3,
+        "progress": False,
+        **fields,
+    }
+
+
 @pytest.mark.libero
 def test_quickstart_runs_end_to_end_and_resumes(tmp_path, libero_assets, capsys):
     out = tmp_path / "quickstart"
@@ -311,21 +328,18 @@ def test_parts_recorded_at_once_equal_parts_recorded_in_turn(tmp_path, libero_as
     from lerobot_dsvla.tools.quickstart import record_parts
 
     def requests(folder: Path) -> list[dict]:
-        common = {
-            "suite": "libero_object",
-            "task_ids": [0],
-            "episodes_per_task": 1,
-            "image_size": 32,
-            "assets_dir": str(libero_assets),
-            "max_steps": 24,
-            "keep_failed": True,
-            "hard_reset": False,
-            "action_noise": 0.3,
-            "progress": False,
-        }
         return [
-            {**common, "output_dir": folder / "a", "start_init_state": 3, "seed": 5},
-            {**common, "output_dir": folder / "b", "start_init_state": 4, "seed": 6, "perturb": "d1"},
+            short_recording(
+                libero_assets, output_dir=folder / "a", episodes_per_task=1, start_init_state=3, seed=5
+            ),
+            short_recording(
+                libero_assets,
+                output_dir=folder / "b",
+                episodes_per_task=1,
+                start_init_state=4,
+                seed=6,
+                perturb="d1",
+            ),
         ]
 
     in_turn = record_parts(requests(tmp_path / "one"), jobs=1, torch_threads=1)
@@ -354,19 +368,7 @@ def test_a_part_recorded_in_pieces_equals_the_part_recorded_whole(tmp_path, libe
 
     from lerobot_dsvla.tools.quickstart import record_parts
 
-    common = {
-        "suite": "libero_object",
-        "task_ids": [0],
-        "image_size": 32,
-        "assets_dir": str(libero_assets),
-        "max_steps": 24,
-        "keep_failed": True,
-        "hard_reset": False,
-        "action_noise": 0.3,
-        "perturb": "d1",
-        "seed": 11,
-        "progress": False,
-    }
+    common = short_recording(libero_assets, perturb="d1", seed=11)
     whole = {**common, "output_dir": tmp_path / "whole", "episodes_per_task": 3, "start_init_state": 5}
     pieces = [
         {**common, "output_dir": tmp_path / "p0", "episodes_per_task": 2, "start_init_state": 5},

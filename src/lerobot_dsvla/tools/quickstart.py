@@ -50,9 +50,9 @@ TINY_CPU_POLICY: dict[str, Any] = tiny_cpu_policy()
 
 DONE_MARKER = ".complete.json"
 # Every LIBERO task ships 50 initial states (its `.pruned_init` file).
+LIBERO_INIT_STATES = 50
 # Two pieces of each part keep two recording workers busy to the end (see demo_pieces).
 PIECES_PER_PART = 2
-LIBERO_INIT_STATES = 50
 
 # How a policy trained on end-effector targets executes them: every step, the temporal ensemble of
 # the chunks that cover it (LeRobot ACT's coefficient).
@@ -387,7 +387,7 @@ class LevelsInBackground:
 
     The quickstart evaluates the scripted expert this way while ``lerobot-train`` runs: training
     keeps one core busy and the expert needs no checkpoint, so on two cores its reference cells
-    cost no wall time. :meth:`stop` lets the running level finish and starts no other; the levels
+    cost about a minute of wall time instead of four. :meth:`stop` lets the running level finish and starts no other; the levels
     left over (and any that failed, with :attr:`error` set) are run again later, where the benchmark's
     complete cells are skipped.
     """

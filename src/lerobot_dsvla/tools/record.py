@@ -233,8 +233,10 @@ def record_dataset(
         first_episode: Where this recording starts in a longer one that it is a piece of: episode
             ``k`` resets with ``seed + first_episode + k`` (the noise and perturbation generators are
             keyed by ``seed`` and that reset seed), so consecutive pieces, each with the whole's
-            ``seed``, its own ``first_episode`` and ``start_init_state`` moved on by as much, record
-            exactly the episodes of the whole (of one task).
+            ``seed``, its own ``first_episode`` and ``start_init_state`` moved on by as much, draw the
+            whole's noise and perturbations (of one task). With ``hard_reset=False`` their frames can
+            still differ slightly: a soft reset after a whole episode leaves the next first frame up
+            to 0.2 mm off a fresh env's.
         image_size: Height and width of both cameras.
         repo_id: Repo id stored in the dataset metadata.
         perturb: Action-perturbation level applied to executed actions (one of
