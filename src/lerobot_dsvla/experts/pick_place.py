@@ -38,6 +38,7 @@ import numpy as np
 from lerobot_dsvla.envs.perturbation import METRES_PER_ACTION_UNIT
 
 MAX_LEAD = 0.05  # metres below a grasp or release point; more drives the fingers into the table or object
+MAX_RELEASE_RADIUS = 0.05  # metres off the place point; wider releases miss LIBERO's smaller targets
 
 # Verified: 5 of 5 fixed initial states (0-4) solved for each listed task, physics-only rollouts,
 # 90-130 steps (spatial, object, goal) and 210-240 steps (libero_10's two-object tasks). Left out:
@@ -182,6 +183,16 @@ class ExpertParams:
     # excess (at most hover_height), so the fingers line up before they reach the object's top instead
     # of landing on it. 0 descends straight.
     descent_cone: float = 0.0
+    # Lower inside a funnel above the release point: on the way over the target the goal's height
+    # above the lowered goal is place_funnel metres per metre the end effector is more than tol_coarse
+    # off the place point horizontally (at most the carry height), so the carried object comes down
+    # while it closes in instead of only once it is over the point. 0 moves over at carry height,
+    # then lowers straight.
+    place_funnel: float = 0.0
+    # Open once at or below the release height within this horizontal distance of the place point
+    # (it must leave the object inside the target: the basket's contain region is 6 cm across each
+    # way from its centre). 0 uses tol_coarse.
+    release_radius: float = 0.0
 
     def __post_init__(self) -> None:
         for name in ("grasp_lead", "release_lead"):
@@ -192,6 +203,16 @@ class ExpertParams:
             raise ValueError(
                 f"the expert's descent_cone must be a finite slope >= 0 (metres of height per metre off "
                 f"the grasp axis; 0 turns it off), got {self.descent_cone!r}."
+            )
+        if not np.isfinite(self.place_funnel) or self.place_funnel < 0:
+            raise ValueError(
+                f"the expert's place_funnel must be a finite slope >= 0 (metres of height per metre off "
+                f"the place point; 0 turns it off), got {self.place_funnel!r}."
+            )
+        if not np.isfinite(self.release_radius) or not 0 <= self.release_radius <= MAX_RELEASE_RADIUS:
+            raise ValueError(
+                f"the expert's release_radius must be in [0, {MAX_RELEASE_RADIUS}] metres (0 uses "
+                f"tol_coarse), got {self.release_radius!r}."
             )
 
 
@@ -416,12 +437,29 @@ class ScriptedExpert:
             goal[2] += float(np.clip(p.descent_cone * off_axis, 0.0, p.hover_height))
         return goal
 
-    def _reached(self, eef: np.ndarray, point: np.ndarray, tol: float, lead: float) -> bool:
-        """Whether the end effector is within ``tol`` of ``point``, or, with a lead, level with it
-        or below it and horizontally within ``tol``."""
+    def _reached(
+        self, eef: np.ndarray, point: np.ndarray, tol: float, lead: float, radius: float = 0.0
+    ) -> bool:
+        """Whether the end effector is within ``tol`` of ``point``, or, with a lead or a radius, no
+        more than ``tol`` above it and horizontally within ``radius`` (``tol`` when 0)."""
         if np.linalg.norm(point - eef) < tol:
             return True
-        return lead > 0 and eef[2] < point[2] + tol and np.linalg.norm(point[:2] - eef[:2]) < tol
+        if lead <= 0 and radius <= 0:
+            return False
+        return eef[2] < point[2] + tol and np.linalg.norm(point[:2] - eef[:2]) < (radius or tol)
+
+    def lowering_goal(self, eef: np.ndarray, release: np.ndarray, carry_z: float) -> np.ndarray:
+        """Where the carry aims from ``eef`` on the way over the target: ``release_lead`` below the
+        release point, raised by the place funnel while the end effector is off the place point
+        horizontally (never above ``carry_z``). Without a funnel, the carry height."""
+        p = self.params
+        goal = release - np.array([0.0, 0.0, p.release_lead])
+        if p.place_funnel <= 0:
+            goal[2] = carry_z
+            return goal
+        off_point = float(np.linalg.norm(release[:2] - eef[:2])) - p.tol_coarse
+        goal[2] = min(goal[2] + max(p.place_funnel * off_point, 0.0), max(carry_z, goal[2]))
+        return goal
 
     def _next(self, phase: Phase) -> None:
         self._phase = phase
@@ -496,25 +534,31 @@ class ScriptedExpert:
             # eef height that puts the carried object's bottom `clearance` above the target's top
             bottom_below_eef = -(offset[2] + self._obj_bottom_rel)
             carry_z = max(target_top, self._carry_floor) + p.carry_clearance + bottom_below_eef
-            place_goal = np.array([target_xy[0] - offset[0], target_xy[1] - offset[1], 0.0])
+            release = np.array([target_xy[0] - offset[0], target_xy[1] - offset[1], 0.0])
+            release[2] = target_top + p.place_clearance + bottom_below_eef
+            if subgoal.relation == "in":
+                release[2] = min(release[2], carry_z)
             if phase is Phase.LIFT:
                 goal = np.array([eef[0], eef[1], max(carry_z, eef[2])])
                 translation = self._move(eef, goal, p.max_action)
                 if eef[2] > carry_z - 0.02 or timed_out:
                     self._next(Phase.ABOVE_TARGET)
             elif phase is Phase.ABOVE_TARGET:
-                goal = place_goal.copy()
-                goal[2] = carry_z
-                translation = self._move(eef, goal, p.max_action)
-                if np.linalg.norm(goal[:2] - eef[:2]) < p.tol_coarse or timed_out:
+                translation = self._move(eef, self.lowering_goal(eef, release, carry_z), p.max_action)
+                if p.place_funnel > 0 and self._reached(
+                    eef, release, p.tol_coarse, p.release_lead, p.release_radius
+                ):
+                    self._next(Phase.OPEN)  # the funnel brought it down within reach: let go
+                elif np.linalg.norm(release[:2] - eef[:2]) < p.tol_coarse or timed_out:
                     self._next(Phase.LOWER)
             else:
-                goal = place_goal.copy()
-                goal[2] = target_top + p.place_clearance + bottom_below_eef
-                if subgoal.relation == "in":
-                    goal[2] = min(goal[2], carry_z)
-                translation = self._move(eef, goal - np.array([0.0, 0.0, p.release_lead]), p.max_action_fine)
-                if self._reached(eef, goal, p.tol_coarse, p.release_lead) or timed_out or stalled:
+                goal = release - np.array([0.0, 0.0, p.release_lead])
+                translation = self._move(eef, goal, p.max_action_fine)
+                if (
+                    self._reached(eef, release, p.tol_coarse, p.release_lead, p.release_radius)
+                    or timed_out
+                    or stalled
+                ):
                     self._next(Phase.OPEN)
         elif phase is Phase.OPEN:
             gripper = -1.0

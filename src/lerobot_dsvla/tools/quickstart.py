@@ -73,6 +73,8 @@ class QuickstartConfig:
     demo_grasp_lead: float = 0.02
     demo_release_lead: float = 0.02
     demo_descent_cone: float = 9.0
+    demo_place_funnel: float = 0.0
+    demo_release_radius: float = 0.0
     image_size: int = 64
     train_steps: int = 2000
     batch_size: int = 16
@@ -441,6 +443,8 @@ def run_quickstart(config: QuickstartConfig) -> dict[str, float]:
         grasp_lead=config.demo_grasp_lead,
         release_lead=config.demo_release_lead,
         descent_cone=config.demo_descent_cone,
+        place_funnel=config.demo_place_funnel,
+        release_radius=config.demo_release_radius,
     )
     config.output_dir.mkdir(parents=True, exist_ok=True)
     env = subprocess_env(config.torch_threads, config.assets_dir)
@@ -709,6 +713,25 @@ def build_parser() -> argparse.ArgumentParser:
         ),
     )
     parser.add_argument(
+        "--demo-place-funnel",
+        type=float,
+        default=defaults.demo_place_funnel,
+        help=(
+            "Metres the expert's carry goal sits above the lowered goal per metre it is more than 12 mm off "
+            "the place point horizontally (lerobot-dsvla-record --expert-place-funnel; default "
+            f"{defaults.demo_place_funnel})."
+        ),
+    )
+    parser.add_argument(
+        "--demo-release-radius",
+        type=float,
+        default=defaults.demo_release_radius,
+        help=(
+            "Metres off the place point within which the expert opens at the release height "
+            f"(lerobot-dsvla-record --expert-release-radius; default {defaults.demo_release_radius})."
+        ),
+    )
+    parser.add_argument(
         "--action-space",
         default=defaults.action_space,
         choices=list(ACTION_SPACES),
@@ -791,6 +814,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         demo_grasp_lead=args.demo_grasp_lead,
         demo_release_lead=args.demo_release_lead,
         demo_descent_cone=args.demo_descent_cone,
+        demo_place_funnel=args.demo_place_funnel,
+        demo_release_radius=args.demo_release_radius,
         image_size=args.image_size,
         train_steps=args.train_steps,
         batch_size=args.batch_size,

@@ -631,6 +631,25 @@ def build_parser() -> argparse.ArgumentParser:
             "line up before they reach the object's top (default 0: descend straight)."
         ),
     )
+    parser.add_argument(
+        "--expert-place-funnel",
+        type=float,
+        default=0.0,
+        help=(
+            "Metres the carry's goal sits above the lowered goal per metre the end effector is more than "
+            "12 mm (the expert's tol_coarse) off the place point horizontally, at most the carry height, so "
+            "the object comes down while it closes in (default 0: move over at carry height, then lower)."
+        ),
+    )
+    parser.add_argument(
+        "--expert-release-radius",
+        type=float,
+        default=0.0,
+        help=(
+            "Metres off the place point horizontally within which the expert opens once at or below the "
+            "release height, at most 0.05 (default 0: the expert's tol_coarse, 12 mm)."
+        ),
+    )
     return parser
 
 
@@ -690,6 +709,8 @@ def main(argv: Sequence[str] | None = None) -> int:
                 grasp_lead=args.expert_grasp_lead,
                 release_lead=args.expert_release_lead,
                 descent_cone=args.expert_descent_cone,
+                place_funnel=args.expert_place_funnel,
+                release_radius=args.expert_release_radius,
             ),
         )
     except (FileExistsError, FileNotFoundError, ValueError) as err:
