@@ -60,6 +60,33 @@ def test_descent_cone_raises_the_goal_while_off_the_grasp_axis() -> None:
     np.testing.assert_allclose(straight.descent_goal(grasp + [0.1, 0, 0], grasp), grasp - [0, 0, 0.01])
 
 
+def test_expert_params_reject_a_bad_place_funnel_or_release_radius() -> None:
+    with pytest.raises(ValueError, match=r"place_funnel must be a finite slope >= 0 .* got -0.5"):
+        ExpertParams(place_funnel=-0.5)
+    with pytest.raises(ValueError, match=r"release_radius must be in \[0, 0.05\] metres .* got 0.08"):
+        ExpertParams(release_radius=0.08)
+    with pytest.raises(ValueError, match="release_radius"):
+        ExpertParams(release_radius=float("nan"))
+    assert ExpertParams(place_funnel=1.5, release_radius=0.05).release_radius == 0.05
+
+
+def test_place_funnel_lowers_the_carry_goal_as_the_end_effector_closes_in() -> None:
+    params = ExpertParams(place_funnel=1.5, release_lead=0.02)
+    expert = ScriptedExpert([["in", "a_1", "b_1"]], params)
+    release, carry_z = np.array([0.02, 0.26, 0.215]), 0.255
+    lowered = release - [0, 0, params.release_lead]
+    # Within tol_coarse of the place point horizontally: the lowered goal, whatever the height.
+    np.testing.assert_allclose(expert.lowering_goal(release + [0.01, 0, 0.04], release, carry_z), lowered)
+    # 2 cm off: (0.02 - tol_coarse) * 1.5 above it, horizontally at the place point.
+    goal = expert.lowering_goal(release + [0.0, -0.02, 0.04], release, carry_z)
+    np.testing.assert_allclose(goal, lowered + [0, 0, 1.5 * (0.02 - params.tol_coarse)])
+    # Far off: the carry height, never above it.
+    np.testing.assert_allclose(expert.lowering_goal(release + [0.2, 0, 0.04], release, carry_z)[2], carry_z)
+    # No funnel: the carry height however close.
+    straight = ScriptedExpert([["in", "a_1", "b_1"]], ExpertParams(release_lead=0.02))
+    np.testing.assert_allclose(straight.lowering_goal(release, release, carry_z), [*release[:2], carry_z])
+
+
 def test_raw_env_of_rejects_unbuilt_env() -> None:
     class Unbuilt:
         _env = None
@@ -247,3 +274,60 @@ def test_descent_cone_stops_descending_onto_the_object_top_while_off_axis(libero
     assert over_rim(straight), ("the straight descent never drove down over the rim", straight_ok)
     assert max(xy for xy, *_ in cone) > 1.5 * off_axis, "the push never took the cone run off the axis"
     assert not over_rim(cone), over_rim(cone)
+
+
+def _hesitant_carries(params: ExpertParams, init_states: list[int]) -> tuple[list[bool], list, list]:
+    """Run the expert with its horizontal motion slowed to a third within 5 cm of the release point, as
+    a hesitant policy would close in.
+
+    Returns:
+        Per episode whether it succeeded; for every carry step over the target (ABOVE_TARGET or
+        LOWER) the end effector's horizontal distance from the release point, its height above it
+        and the commanded vertical motion (action units); and per release the horizontal distance.
+    """
+    steps: list[tuple[float, float, float]] = []
+    releases: list[float] = []
+
+    def slow_over_target(expert: ScriptedExpert, obs: dict, phase: Phase, action: np.ndarray) -> np.ndarray:
+        if phase in (Phase.ABOVE_TARGET, Phase.LOWER):
+            eef = np.asarray(obs["robot0_eef_pos"], dtype=float)
+            release, _ = expert.release_point(obs)
+            xy = float(np.linalg.norm(eef[:2] - release[:2]))
+            steps.append((xy, float(eef[2] - release[2]), float(action[2])))
+            if expert.phase is Phase.OPEN:
+                releases.append(xy)
+            if xy < 0.05:
+                action[:2] /= 3.0
+        return action
+
+    lengths = _run_episodes("libero_object", 0, init_states, params=params, on_step=slow_over_target)
+    return [n is not None for n in lengths], steps, releases
+
+
+@pytest.mark.libero
+def test_place_funnel_lowers_while_closing_in_and_releases_within_its_radius(libero_assets: Path) -> None:
+    """Approaching the basket slowly, the straight carry stays at its height until it is within
+    tol_coarse of the place point (its corrections of an overshoot command a few millimetres); with the
+    funnel it is already going down by centimetres 1.2-3 cm out, and it opens
+    at the release height within the release radius, inside the basket."""
+    params = ExpertParams(grasp_lead=0.02, release_lead=0.02, descent_cone=9.0)
+    funnel = ExpertParams(
+        grasp_lead=0.02, release_lead=0.02, descent_cone=9.0, place_funnel=1.5, release_radius=0.025
+    )
+    straight_ok, straight, _ = _hesitant_carries(params, [0, 1])
+    funnel_ok, funneled, releases = _hesitant_carries(funnel, [0, 1])
+    assert all(straight_ok) and all(funnel_ok), (straight_ok, funnel_ok)
+
+    def downward_in_band(steps: list) -> list[bool]:
+        """Per step 1.2-3 cm out and above the release point: whether it commands over 1 cm down."""
+        return [
+            vz * params.action_scale < -0.01
+            for xy, dz, vz in steps
+            if params.tol_coarse < xy < 0.03 and dz > 0
+        ]
+
+    straight_band, funnel_band = downward_in_band(straight), downward_in_band(funneled)
+    assert straight_band and funnel_band, "no carry step passed 1.2-3 cm from the release point"
+    assert not any(straight_band), straight_band
+    assert np.mean(funnel_band) > 0.5, funnel_band
+    assert len(releases) == 2 and max(releases) < funnel.release_radius, releases

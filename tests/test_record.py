@@ -317,6 +317,11 @@ def test_noise_correlation_must_be_below_one(tmp_path: Path, capsys: pytest.Capt
     assert main([*argv, "--expert-descent-cone", "-2"]) == 2
     assert "the expert's descent_cone must be a finite slope >= 0" in capsys.readouterr().err
     assert not (tmp_path / "ds").exists()
+    assert main([*argv, "--expert-place-funnel", "-1"]) == 2
+    assert "the expert's place_funnel must be a finite slope >= 0" in capsys.readouterr().err
+    assert main([*argv, "--expert-release-radius", "0.1"]) == 2
+    assert "the expert's release_radius must be in [0, 0.05] metres" in capsys.readouterr().err
+    assert not (tmp_path / "ds").exists()
 
 
 @pytest.mark.parametrize(

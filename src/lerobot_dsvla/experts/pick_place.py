@@ -295,6 +295,22 @@ class ScriptedExpert:
         obj = self.subgoals[min(self._index, len(self.subgoals) - 1)].obj
         return np.asarray(raw_obs[f"{obj}_pos"], dtype=float) + self._grasp_rel
 
+    def release_point(self, raw_obs: dict[str, np.ndarray]) -> tuple[np.ndarray, float]:
+        """Where the end effector opens over the current subgoal's target, and the height it carries
+        the object at on the way there (world metres; meaningful once the object is grasped)."""
+        p = self.params
+        subgoal = self.subgoals[min(self._index, len(self.subgoals) - 1)]
+        target_xy, target_top = self._target_point(raw_obs)
+        offset = self._grasp_offset if self._grasp_offset is not None else np.zeros(3)
+        # eef height that puts the carried object's bottom `clearance` above the target's top
+        bottom_below_eef = -(offset[2] + self._obj_bottom_rel)
+        carry_z = max(target_top, self._carry_floor) + p.carry_clearance + bottom_below_eef
+        release = np.array([target_xy[0] - offset[0], target_xy[1] - offset[1], 0.0])
+        release[2] = target_top + p.place_clearance + bottom_below_eef
+        if subgoal.relation == "in":
+            release[2] = min(release[2], carry_z)
+        return release, float(carry_z)
+
     @property
     def done(self) -> bool:
         """Whether every subgoal has been executed."""
@@ -529,15 +545,7 @@ class ScriptedExpert:
             self._next(Phase.ABOVE_OBJECT)
         elif phase in (Phase.LIFT, Phase.ABOVE_TARGET, Phase.LOWER):
             gripper = 1.0
-            target_xy, target_top = self._target_point(raw_obs)
-            offset = self._grasp_offset if self._grasp_offset is not None else np.zeros(3)
-            # eef height that puts the carried object's bottom `clearance` above the target's top
-            bottom_below_eef = -(offset[2] + self._obj_bottom_rel)
-            carry_z = max(target_top, self._carry_floor) + p.carry_clearance + bottom_below_eef
-            release = np.array([target_xy[0] - offset[0], target_xy[1] - offset[1], 0.0])
-            release[2] = target_top + p.place_clearance + bottom_below_eef
-            if subgoal.relation == "in":
-                release[2] = min(release[2], carry_z)
+            release, carry_z = self.release_point(raw_obs)
             if phase is Phase.LIFT:
                 goal = np.array([eef[0], eef[1], max(carry_z, eef[2])])
                 translation = self._move(eef, goal, p.max_action)
