@@ -73,8 +73,8 @@ class QuickstartConfig:
     demo_grasp_lead: float = 0.02
     demo_release_lead: float = 0.02
     demo_descent_cone: float = 9.0
-    demo_place_funnel: float = 0.0
-    demo_release_radius: float = 0.0
+    demo_place_funnel: float = 1.5
+    demo_release_radius: float = 0.025
     image_size: int = 64
     train_steps: int = 2000
     batch_size: int = 16
