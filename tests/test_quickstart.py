@@ -313,7 +313,7 @@ def test_demo_perturb_records_one_part_per_level_and_merges_them(tmp_path, monke
 def test_the_default_recipe_succeeds_clean(tmp_path, libero_assets):
     """The README's recipe at full size (40 demonstrations, 2000 steps, 10 held-out episodes), clean
     only and without the expert's row: the tiny DS-VLA must succeed at least once. About 22 min on
-    2 CPU cores; the README states the range it lands in over three seeds."""
+    2 CPU cores; the README states the range it lands in over four seeds."""
     out = tmp_path / "quickstart"
     args = ["--output-dir", str(out), "--levels", "none", "--no-expert", "--assets-dir", str(libero_assets)]
     assert main(args) == 0

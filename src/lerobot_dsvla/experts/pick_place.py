@@ -38,7 +38,7 @@ import numpy as np
 from lerobot_dsvla.envs.perturbation import METRES_PER_ACTION_UNIT
 
 MAX_LEAD = 0.05  # metres below a grasp or release point; more drives the fingers into the table or object
-MAX_RELEASE_RADIUS = 0.05  # metres off the place point; wider releases miss LIBERO's smaller targets
+MAX_RELEASE_RADIUS = 0.05  # metres off the place point; the basket's opening reaches 6.1 cm from its centre
 
 # Verified: 5 of 5 fixed initial states (0-4) solved for each listed task, physics-only rollouts,
 # 90-130 steps (spatial, object, goal) and 210-240 steps (libero_10's two-object tasks). Left out:
@@ -190,8 +190,8 @@ class ExpertParams:
     # then lowers straight.
     place_funnel: float = 0.0
     # Open once at or below the release height within this horizontal distance of the place point
-    # (it must leave the object inside the target: the basket's contain region is 6 cm across each
-    # way from its centre). 0 uses tol_coarse.
+    # (it must leave the object inside the target: the basket's contain region reaches 6.1 cm from its
+    # centre each way). 0 uses tol_coarse.
     release_radius: float = 0.0
 
     def __post_init__(self) -> None:
@@ -199,16 +199,13 @@ class ExpertParams:
             lead = getattr(self, name)
             if not np.isfinite(lead) or not 0 <= lead <= MAX_LEAD:
                 raise ValueError(f"the expert's {name} must be in [0, {MAX_LEAD}] metres, got {lead!r}.")
-        if not np.isfinite(self.descent_cone) or self.descent_cone < 0:
-            raise ValueError(
-                f"the expert's descent_cone must be a finite slope >= 0 (metres of height per metre off "
-                f"the grasp axis; 0 turns it off), got {self.descent_cone!r}."
-            )
-        if not np.isfinite(self.place_funnel) or self.place_funnel < 0:
-            raise ValueError(
-                f"the expert's place_funnel must be a finite slope >= 0 (metres of height per metre off "
-                f"the place point; 0 turns it off), got {self.place_funnel!r}."
-            )
+        for name, measured_from in (("descent_cone", "the grasp axis"), ("place_funnel", "the place point")):
+            slope = getattr(self, name)
+            if not np.isfinite(slope) or slope < 0:
+                raise ValueError(
+                    f"the expert's {name} must be a finite slope >= 0 (metres of height per metre off "
+                    f"{measured_from}; 0 turns it off), got {slope!r}."
+                )
         if not np.isfinite(self.release_radius) or not 0 <= self.release_radius <= MAX_RELEASE_RADIUS:
             raise ValueError(
                 f"the expert's release_radius must be in [0, {MAX_RELEASE_RADIUS}] metres (0 uses "
@@ -299,7 +296,7 @@ class ScriptedExpert:
         """Where the end effector opens over the current subgoal's target, and the height it carries
         the object at on the way there (world metres; meaningful once the object is grasped)."""
         p = self.params
-        subgoal = self.subgoals[min(self._index, len(self.subgoals) - 1)]
+        subgoal = self.subgoals[self._index]
         target_xy, target_top = self._target_point(raw_obs)
         offset = self._grasp_offset if self._grasp_offset is not None else np.zeros(3)
         # eef height that puts the carried object's bottom `clearance` above the target's top

@@ -7,8 +7,10 @@ Stages, each in its own folder under ``--output-dir`` and skipped when already c
    states the evaluation does not use, into a LeRobotDataset v3, with noise injected into the
    executed motion and a third of them each under d1 and d2 (the labels stay the expert's
    commands, as the end-effector positions they aim at) so the policy learns to recover; the
-   expert descends inside a cone over the object and aims 2 cm through its grasp and release
-   points, so the labels line the fingers up before the object's top and then drive through;
+   expert descends inside a cone over the object, aims 2 cm through its grasp and release
+   points and comes down inside a funnel over the target, so the labels line the fingers up
+   before the object's top, drive through, and say "down, then open" wherever over the target the
+   policy arrives;
 3. ``train/``     DS-VLA trained on them with ``lerobot-train``, executing each step as the temporal
    ensemble of its chunks; the expert's benchmark cells run beside it on the core it leaves free;
 4. ``benchmark/`` ``lerobot-dsvla-benchmark``: the trained policy and the expert, clean and under
@@ -389,9 +391,9 @@ class LevelsInBackground:
 
     The quickstart evaluates the scripted expert this way while ``lerobot-train`` runs: training
     keeps one core busy and the expert needs no checkpoint, so on two cores its reference cells
-    cost about a minute of wall time instead of four. :meth:`stop` lets the running level finish and starts no other; the levels
-    left over (and any that failed, with :attr:`error` set) are run again later, where the benchmark's
-    complete cells are skipped.
+    cost about a minute of wall time instead of four. :meth:`stop` lets the running level finish
+    and starts no other; the levels left over (and any that failed, with :attr:`error` set) are run
+    again later, where the benchmark's complete cells are skipped.
     """
 
     def __init__(self, run_level: Callable[[str], Any], levels: Sequence[str]) -> None:
@@ -702,13 +704,14 @@ def build_parser() -> argparse.ArgumentParser:
             f"(lerobot-dsvla-record --expert-grasp-lead; default {defaults.demo_grasp_lead})."
         ),
     )
+    tol_fine_mm, tol_coarse_mm = 1000 * ExpertParams.tol_fine, 1000 * ExpertParams.tol_coarse
     parser.add_argument(
         "--demo-descent-cone",
         type=float,
         default=defaults.demo_descent_cone,
         help=(
-            "Metres the expert's descent goal is raised per metre it is more than 6 mm off the grasp "
-            "point's vertical (lerobot-dsvla-record --expert-descent-cone; default "
+            f"Metres the expert's descent goal is raised per metre it is more than {tol_fine_mm:.0f} mm off "
+            "the grasp point's vertical (lerobot-dsvla-record --expert-descent-cone; default "
             f"{defaults.demo_descent_cone})."
         ),
     )
@@ -717,9 +720,9 @@ def build_parser() -> argparse.ArgumentParser:
         type=float,
         default=defaults.demo_place_funnel,
         help=(
-            "Metres the expert's carry goal sits above the lowered goal per metre it is more than 12 mm off "
-            "the place point horizontally (lerobot-dsvla-record --expert-place-funnel; default "
-            f"{defaults.demo_place_funnel})."
+            "Metres the expert's carry goal sits above the lowered goal per metre it is more than "
+            f"{tol_coarse_mm:.0f} mm off the place point horizontally (lerobot-dsvla-record "
+            f"--expert-place-funnel; default {defaults.demo_place_funnel})."
         ),
     )
     parser.add_argument(

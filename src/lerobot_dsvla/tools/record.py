@@ -55,7 +55,7 @@ from lerobot_dsvla.envs.eef_target import (
     delta_to_eef_target,
 )
 from lerobot_dsvla.envs.perturbation import PERTURBATION_LEVELS
-from lerobot_dsvla.experts.pick_place import ExpertParams
+from lerobot_dsvla.experts.pick_place import MAX_RELEASE_RADIUS, ExpertParams
 
 logger = logging.getLogger(__name__)
 
@@ -621,14 +621,15 @@ def build_parser() -> argparse.ArgumentParser:
         default=0.0,
         help="The same below the grasp point while descending, closing as it passes (default 0).",
     )
+    tol_fine_mm, tol_coarse_mm = 1000 * ExpertParams.tol_fine, 1000 * ExpertParams.tol_coarse
     parser.add_argument(
         "--expert-descent-cone",
         type=float,
         default=0.0,
         help=(
-            "Metres the descent's goal is raised per metre the end effector is more than 6 mm (the "
-            "expert's tol_fine) off the grasp point's vertical, at most the hover height, so the fingers "
-            "line up before they reach the object's top (default 0: descend straight)."
+            f"Metres the descent's goal is raised per metre the end effector is more than {tol_fine_mm:.0f} "
+            "mm (the expert's tol_fine) off the grasp point's vertical, at most the hover height, so the "
+            "fingers line up before they reach the object's top (default 0: descend straight)."
         ),
     )
     parser.add_argument(
@@ -637,8 +638,9 @@ def build_parser() -> argparse.ArgumentParser:
         default=0.0,
         help=(
             "Metres the carry's goal sits above the lowered goal per metre the end effector is more than "
-            "12 mm (the expert's tol_coarse) off the place point horizontally, at most the carry height, so "
-            "the object comes down while it closes in (default 0: move over at carry height, then lower)."
+            f"{tol_coarse_mm:.0f} mm (the expert's tol_coarse) off the place point horizontally, at most the "
+            "carry height, so the object comes down while it closes in (default 0: move over at carry "
+            "height, then lower)."
         ),
     )
     parser.add_argument(
@@ -647,7 +649,8 @@ def build_parser() -> argparse.ArgumentParser:
         default=0.0,
         help=(
             "Metres off the place point horizontally within which the expert opens once at or below the "
-            "release height, at most 0.05 (default 0: the expert's tol_coarse, 12 mm)."
+            f"release height, at most {MAX_RELEASE_RADIUS} (default 0: the expert's tol_coarse, "
+            f"{tol_coarse_mm:.0f} mm)."
         ),
     )
     return parser
