@@ -292,6 +292,16 @@ class ScriptedExpert:
         obj = self.subgoals[min(self._index, len(self.subgoals) - 1)].obj
         return np.asarray(raw_obs[f"{obj}_pos"], dtype=float) + self._grasp_rel
 
+    def object_top(self, raw_obs: dict[str, np.ndarray]) -> float:
+        """The height of the current subgoal's object's top, in world metres."""
+        obj = self.subgoals[min(self._index, len(self.subgoals) - 1)].obj
+        return float(raw_obs[f"{obj}_pos"][2]) + self._obj_bottom_rel + self._obj_height
+
+    def shift_grasp_point(self, offset: np.ndarray) -> None:
+        """Move the current subgoal's grasp point by ``offset`` (world metres) until it is planned
+        again (after a regrasp or for the next subgoal); :class:`MissedApproach` aims past an object so."""
+        self._grasp_rel = self._grasp_rel + np.asarray(offset, dtype=float)
+
     def release_point(self, raw_obs: dict[str, np.ndarray]) -> tuple[np.ndarray, float]:
         """Where the end effector opens over the current subgoal's target, and the height it carries
         the object at on the way there (world metres; meaningful once the object is grasped)."""

@@ -77,6 +77,8 @@ class QuickstartConfig:
     demo_descent_cone: float = 9.0
     demo_place_funnel: float = 1.5
     demo_release_radius: float = 0.025
+    demo_miss_share: float = 0.0
+    demo_miss_distance: float = 0.03
     image_size: int = 64
     train_steps: int = 2000
     batch_size: int = 16
@@ -499,6 +501,8 @@ def run_quickstart(config: QuickstartConfig) -> dict[str, float]:
                 "hard_reset": False,
                 "action_space": config.action_space,
                 "expert_params": expert_params,
+                "miss_share": config.demo_miss_share,
+                "miss_distance": config.demo_miss_distance,
                 "progress": jobs == 1,
             }
             for piece, folder in zip(pieces, piece_dirs, strict=True)
@@ -735,6 +739,25 @@ def build_parser() -> argparse.ArgumentParser:
         ),
     )
     parser.add_argument(
+        "--demo-miss-share",
+        type=float,
+        default=defaults.demo_miss_share,
+        help=(
+            "Share of the demonstrations whose first approach misses on purpose, down onto the object's "
+            "top, so they show the expert's recovery (lerobot-dsvla-record --miss-share; default "
+            f"{defaults.demo_miss_share})."
+        ),
+    )
+    parser.add_argument(
+        "--demo-miss-distance",
+        type=float,
+        default=defaults.demo_miss_distance,
+        help=(
+            "Metres past the grasp point such a miss aims at most (lerobot-dsvla-record --miss-distance; "
+            f"default {defaults.demo_miss_distance})."
+        ),
+    )
+    parser.add_argument(
         "--action-space",
         default=defaults.action_space,
         choices=list(ACTION_SPACES),
@@ -819,6 +842,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         demo_descent_cone=args.demo_descent_cone,
         demo_place_funnel=args.demo_place_funnel,
         demo_release_radius=args.demo_release_radius,
+        demo_miss_share=args.demo_miss_share,
+        demo_miss_distance=args.demo_miss_distance,
         image_size=args.image_size,
         train_steps=args.train_steps,
         batch_size=args.batch_size,

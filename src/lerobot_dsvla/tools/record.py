@@ -55,6 +55,7 @@ from lerobot_dsvla.envs.eef_target import (
     delta_to_eef_target,
 )
 from lerobot_dsvla.envs.perturbation import PERTURBATION_LEVELS
+from lerobot_dsvla.experts.missed_approach import MAX_MISS_DISTANCE
 from lerobot_dsvla.experts.pick_place import MAX_RELEASE_RADIUS, ExpertParams
 
 logger = logging.getLogger(__name__)
@@ -64,6 +65,7 @@ FPS = 20  # LIBERO's control frequency, LeRobot's LiberoEnv config fps
 STATE_NAMES = ["x", "y", "z", "axis_angle1", "axis_angle2", "axis_angle3", "gripper_left", "gripper_right"]
 ACTION_NAMES = ["x", "y", "z", "roll", "pitch", "yaw", "gripper"]
 IMAGE_KEYS = ("observation.images.image", "observation.images.image2")
+MISS_STREAM = 3  # keys the per-episode miss draws apart from the expert-share draws of the same episode
 DATASET_MARKER = Path("meta") / "info.json"  # every LeRobotDataset has it; --overwrite replaces only these
 
 
@@ -80,6 +82,7 @@ class RecordSummary:
         episode_lengths: Frames of each saved episode.
         failures: ``(task_id, init_state)`` of each failed episode.
         kept_failed: Whether failed episodes were saved too.
+        n_missed: Episodes whose first approach was a deliberate miss (``miss_share``).
     """
 
     n_saved: int
@@ -90,6 +93,7 @@ class RecordSummary:
     episode_lengths: list[int] = field(default_factory=list)
     failures: list[tuple[int, int]] = field(default_factory=list)
     kept_failed: bool = False
+    n_missed: int = 0
 
 
 def dataset_features(
@@ -214,6 +218,8 @@ def record_dataset(
     keep_failed: bool | None = None,
     action_space: str = "delta",
     expert_params: ExpertParams | None = None,
+    miss_share: float = 0.0,
+    miss_distance: float = 0.03,
 ) -> RecordSummary:
     """Record scripted-expert episodes of LIBERO tasks into a local LeRobotDataset.
 
@@ -270,6 +276,14 @@ def record_dataset(
         expert_params: The scripted expert's gains, tolerances and leads (e.g.
             ``ExpertParams(release_lead=0.02)``: aim 2 cm below the release point and open on passing
             it); ``None``: the defaults.
+        miss_share: The probability (drawn per episode, seeded by ``seed`` and the episode) that the
+            episode's first approach is a :class:`~lerobot_dsvla.experts.MissedApproach`: it drives
+            the open fingers down onto the object's top past its grasp point, then the expert drives
+            on. The expert labels every step, so these episodes show its recovery from a policy's
+            missed grasp (give ``expert_params`` a ``descent_cone``, which makes it rise from there
+            instead of pressing on). 0: none.
+        miss_distance: How far past the grasp point a miss aims, at most (metres; each miss draws
+            its distance uniformly from half this to this).
 
     Returns:
         A :class:`RecordSummary`. The dataset exists only when ``n_saved > 0``.
@@ -315,6 +329,15 @@ def record_dataset(
         raise ValueError(
             "expert_share and policy_overrides apply only when a policy drives: pass policy_path."
         )
+    if not np.isfinite(miss_share) or not 0 <= miss_share <= 1:
+        raise ValueError(f"miss_share must be a probability in [0, 1], got {miss_share!r}.")
+    if miss_share > 0 and not 0 < miss_distance <= MAX_MISS_DISTANCE:
+        raise ValueError(
+            f"miss_distance must be in (0, {MAX_MISS_DISTANCE}] metres past the grasp point, got "
+            f"{miss_distance!r}."
+        )
+    if miss_share > 0 and policy_path is not None:
+        raise ValueError("miss_share applies only when the expert drives: leave out policy_path or it.")
     if policy_path is not None:
         from lerobot_dsvla.envs.policy_actor import require_checkpoint
 
@@ -331,7 +354,7 @@ def record_dataset(
     from tqdm.auto import tqdm
 
     from lerobot_dsvla.envs.configs import LiberoPerturbedEnvConfig
-    from lerobot_dsvla.experts import ScriptedExpert, raw_observation
+    from lerobot_dsvla.experts import MissedApproach, ScriptedExpert, raw_observation
 
     t0 = time.perf_counter()
     suite_obj = _get_suite(suite)
@@ -382,12 +405,20 @@ def record_dataset(
                     share_rng = np.random.default_rng([seed, episode_counter])
                     episode_counter += 1
                     expert = ScriptedExpert.from_env(base, expert_params)
+                    miss = None
+                    if miss_share > 0:
+                        miss_rng = np.random.default_rng([seed, episode_counter - 1, MISS_STREAM])
+                        if miss_rng.random() < miss_share:
+                            distance = miss_rng.uniform(0.5, 1.0) * miss_distance
+                            miss = MissedApproach.from_env(base, expert_params, distance)
+                            summary.n_missed += 1
                     if actor is not None:
                         actor.reset()
                     frames: list[dict[str, Any]] = []
                     success = False
                     for _ in range(horizon):
-                        action = expert.act(raw_observation(base)).astype(np.float32)
+                        raw = raw_observation(base)
+                        action = expert.act(raw).astype(np.float32)
                         processed = view.process(obs, instruction)
                         frame = view.frame(processed)
                         eef = frame["observation.state"][TARGET_DIMS]
@@ -396,6 +427,9 @@ def record_dataset(
                             delta_to_eef_target(action, eef) if action_space == "eef_target" else action
                         )
                         frames.append(frame)
+                        missed_action = miss.act(raw) if miss is not None else None
+                        if missed_action is not None:
+                            action = missed_action  # executed; the label stays the expert's
                         if actor is not None:
                             # The policy is asked every step, so its action queue advances as in eval.
                             policy_action = actor.act(processed)
@@ -653,6 +687,25 @@ def build_parser() -> argparse.ArgumentParser:
             f"{tol_coarse_mm:.0f} mm)."
         ),
     )
+    parser.add_argument(
+        "--miss-share",
+        type=float,
+        default=0.0,
+        help=(
+            "Share of episodes whose first approach misses on purpose: it drives the open fingers down "
+            "onto the object's top past the grasp point, then the expert drives on, labelling every step "
+            "(its recovery from a policy's missed grasp: give --expert-descent-cone, which lifts it). Default 0."
+        ),
+    )
+    parser.add_argument(
+        "--miss-distance",
+        type=float,
+        default=0.03,
+        help=(
+            "Metres past the grasp point a miss aims at most, along the arm's approach; each draws "
+            f"uniformly from half this to this (at most {MAX_MISS_DISTANCE}; default 0.03)."
+        ),
+    )
     return parser
 
 
@@ -715,6 +768,8 @@ def main(argv: Sequence[str] | None = None) -> int:
                 place_funnel=args.expert_place_funnel,
                 release_radius=args.expert_release_radius,
             ),
+            miss_share=args.miss_share,
+            miss_distance=args.miss_distance,
         )
     except (FileExistsError, FileNotFoundError, ValueError) as err:
         print(f"lerobot-dsvla-record: error: {err}", file=sys.stderr)
@@ -731,6 +786,8 @@ def main(argv: Sequence[str] | None = None) -> int:
             f"Recorded {summary.n_saved}/{total} successful episodes in {summary.wall_time_s:.1f} s "
             f"({summary.n_failed} failed, not saved) -> {summary.root}"
         )
+    if summary.n_missed:
+        print(f"{summary.n_missed} of them began with a missed approach (--miss-share).")
     if summary.failures:
         print("Failed (task_id, init_state): " + ", ".join(f"({t}, {s})" for t, s in summary.failures))
     if summary.n_saved == 0:
