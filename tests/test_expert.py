@@ -10,7 +10,15 @@ from typing import Any
 import numpy as np
 import pytest
 
-from lerobot_dsvla.experts import SUPPORTED_TASKS, ExpertParams, ScriptedExpert, raw_env_of, supports
+from lerobot_dsvla.experts import (
+    SUPPORTED_TASKS,
+    ExpertParams,
+    MissedApproach,
+    ScriptedExpert,
+    raw_env_of,
+    supports,
+)
+from lerobot_dsvla.experts.missed_approach import LANDED_HEIGHT
 from lerobot_dsvla.experts.pick_place import Phase
 
 SETTLE_STEPS = 10  # LeRobot's LiberoEnv no-ops after each reset
@@ -85,6 +93,12 @@ def test_place_funnel_lowers_the_carry_goal_as_the_end_effector_closes_in() -> N
     # No funnel: the carry height however close.
     straight = ScriptedExpert([["in", "a_1", "b_1"]], ExpertParams(release_lead=0.02))
     np.testing.assert_allclose(straight.lowering_goal(release, release, carry_z), [*release[:2], carry_z])
+
+
+@pytest.mark.parametrize("distance", [0.0, -0.01, 0.051, float("nan")])
+def test_missed_approach_rejects_a_distance_out_of_range(distance: float) -> None:
+    with pytest.raises(ValueError, match=r"distance must be in \(0, 0.05\] metres past the grasp point"):
+        MissedApproach([["in", "a_1", "b_1"]], ExpertParams(), distance)
 
 
 def test_raw_env_of_rejects_unbuilt_env() -> None:
@@ -331,3 +345,56 @@ def test_place_funnel_lowers_while_closing_in_and_releases_within_its_radius(lib
     assert not any(straight_band), straight_band
     assert np.mean(funnel_band) > 0.5, funnel_band
     assert len(releases) == 2 and max(releases) < funnel.release_radius, releases
+
+
+QUICKSTART_EXPERT = ExpertParams(
+    grasp_lead=0.02, release_lead=0.02, descent_cone=9.0, place_funnel=1.5, release_radius=0.025
+)
+
+
+@pytest.mark.libero
+@pytest.mark.parametrize("distance", [0.015, 0.03])
+def test_missed_approach_lands_on_the_object_top_past_it_and_the_expert_recovers(
+    libero_assets: Path, distance: float
+) -> None:
+    """The miss brings the open fingers down onto the can's top beyond the grasp point along the arm's
+    approach, as a policy that misjudges the can does, and hands over there; the expert, labelling
+    every step, commands the arm up from there and then grasps and places the can."""
+    env, states = _physics_env("libero_object", 0)
+    try:
+        for k in (0, 1):
+            env.reset()
+            obs = env.set_init_state(states[k])
+            for _ in range(SETTLE_STEPS):
+                obs, *_ = env.step([0, 0, 0, 0, 0, 0, -1])
+            expert = ScriptedExpert.from_env(env, QUICKSTART_EXPERT)
+            miss = MissedApproach.from_env(env, QUICKSTART_EXPERT, distance)
+            start = np.asarray(obs["robot0_eef_pos"], dtype=float)
+            grasp = expert.grasp_point(obs)
+            np.testing.assert_allclose(np.linalg.norm(miss.miss_point[:2] - grasp[:2]), distance, rtol=1e-6)
+            handover, success, labels_after = None, False, []
+            for step in range(400):
+                label = expert.act(obs)
+                driven = miss.act(obs)
+                eef = np.asarray(obs["robot0_eef_pos"], dtype=float)
+                if driven is None and handover is None:
+                    handover = (step, eef, expert.grasp_point(obs), expert.object_top(obs))
+                if handover is not None and step < handover[0] + 3:
+                    labels_after.append(float(label[2]))
+                obs, *_ = env.step(label if driven is None else driven)
+                if env.check_success():
+                    success = True
+                    break
+            assert handover is not None, "the miss never handed over"
+            _, eef, grasp, top = handover
+            past = eef[:2] - grasp[:2]
+            approach = (grasp[:2] - start[:2]) / np.linalg.norm(grasp[:2] - start[:2])
+            # Down at the can's top (not at grasp height beside it), more than a centimetre past its
+            # axis, on the far side along the approach.
+            assert top - 0.01 < eef[2] < top + LANDED_HEIGHT, (eef, top)
+            assert np.linalg.norm(past) > 0.01 and past @ approach > 0.005, past
+            assert miss.act(obs) is None and not miss.driving  # handed over for good
+            assert min(labels_after) > 0.2, labels_after  # the expert's label: up, off the can's top
+            assert success, f"initial state {k}: the expert did not recover from the miss"
+    finally:
+        env.close()

@@ -124,15 +124,18 @@ def test_noise_correlation_and_train_workers_reach_their_stages(tmp_path, monkey
     assert seen["expert_params"].release_lead == 0.02 and seen["expert_params"].grasp_lead == 0.02
     assert seen["expert_params"].descent_cone == 9.0
     assert seen["expert_params"].place_funnel == 1.5 and seen["expert_params"].release_radius == 0.025
+    assert seen["miss_share"] == 0.0 and seen["miss_distance"] == 0.03
     with pytest.raises(RecorderCalledError):
         main(
             [*argv, "--action-space", "delta", "--demo-release-lead", "0", "--demo-grasp-lead", "0.01"]
             + ["--demo-descent-cone", "0", "--demo-place-funnel", "2", "--demo-release-radius", "0.03"]
+            + ["--demo-miss-share", "0.5", "--demo-miss-distance", "0.02"]
         )
     assert seen["action_space"] == "delta"
     assert seen["expert_params"].release_lead == 0.0 and seen["expert_params"].grasp_lead == 0.01
     assert seen["expert_params"].descent_cone == 0.0
     assert seen["expert_params"].place_funnel == 2.0 and seen["expert_params"].release_radius == 0.03
+    assert seen["miss_share"] == 0.5 and seen["miss_distance"] == 0.02
     config = QuickstartConfig(output_dir=tmp_path, train_workers=1)
     arguments = train_arguments(config, tmp_path / "backbone", tmp_path / "data", tmp_path / "train")
     assert "--num_workers=1" in arguments and "--num_workers=0" not in arguments

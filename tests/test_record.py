@@ -212,6 +212,43 @@ def test_eef_target_labels_are_the_goals_of_the_same_episodes_deltas(
     assert args.action_space == "eef_target"
 
 
+@pytest.mark.libero
+def test_a_missed_approach_is_executed_while_the_expert_labels(libero_assets: Path, tmp_path: Path) -> None:
+    """With miss_share=1 the first approach lands on the can's top past it and the labels there are the
+    expert's way up; without it the same episode descends in line and the labels never say so."""
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    from lerobot_dsvla.experts import ExpertParams
+
+    recorded, summaries = {}, {}
+    for share in (0.0, 1.0):
+        root = tmp_path / f"share{share}"
+        summaries[share] = record_dataset(
+            "libero_object", [0], root, image_size=32, max_steps=45, hard_reset=False, progress=False,
+            keep_failed=True, action_space="eef_target", repo_id=REPO_ID,
+            expert_params=ExpertParams(grasp_lead=0.02, descent_cone=9.0), miss_share=share,
+        )  # fmt: skip
+        data = LeRobotDataset(REPO_ID, root=root).hf_dataset
+        recorded[share] = tuple(
+            np.stack([np.asarray(row[key]) for row in data]) for key in ("observation.state", "action")
+        )
+    assert (summaries[0.0].n_missed, summaries[1.0].n_missed) == (0, 1)
+    (state, label), (missed_state, missed_label) = recorded[0.0], recorded[1.0]
+    np.testing.assert_array_equal(missed_state[0], state[0])  # the same episode's first frame
+    np.testing.assert_allclose(missed_label[0], label[0], atol=1e-6)  # labelled by the same expert
+    assert np.abs(missed_state[:, :3] - state[:, :3]).max() > 0.01  # but a different path executed
+
+    def up_from_the_can_top(states: np.ndarray, labels: np.ndarray) -> np.ndarray:
+        """Frames at the can's top height (7-9 cm) whose label aims over 1 cm higher."""
+        z = states[:, 2]
+        return (z > 0.07) & (z < 0.09) & (labels[:, 2] > z + 0.01)
+
+    assert up_from_the_can_top(missed_state, missed_label).any()
+    assert not up_from_the_can_top(state, label).any()
+    args = build_parser().parse_args([*BASE_ARGS, "--output-dir", "x", "--miss-share", "0.25"])
+    assert (args.miss_share, args.miss_distance) == (0.25, 0.03)
+
+
 def test_action_noise_perturbs_only_the_executed_translation() -> None:
     from tests.helpers import RecordingEnv
 
@@ -322,6 +359,13 @@ def test_noise_correlation_must_be_below_one(tmp_path: Path, capsys: pytest.Capt
     assert main([*argv, "--expert-release-radius", "0.1"]) == 2
     assert "the expert's release_radius must be in [0, 0.05] metres" in capsys.readouterr().err
     assert not (tmp_path / "ds").exists()
+    assert main([*argv, "--miss-share", "2"]) == 2
+    assert "miss_share must be a probability in [0, 1], got 2.0" in capsys.readouterr().err
+    assert main([*argv, "--miss-share", "0.3", "--miss-distance", "0.1"]) == 2
+    assert (
+        "miss_distance must be in (0, 0.05] metres past the grasp point, got 0.1" in capsys.readouterr().err
+    )
+    assert not (tmp_path / "ds").exists()
 
 
 @pytest.mark.parametrize(
@@ -331,6 +375,10 @@ def test_noise_correlation_must_be_below_one(tmp_path: Path, capsys: pytest.Capt
         ({"expert_share": 0.5}, "apply only when a policy drives: pass policy_path"),
         ({"policy_overrides": {"n_action_steps": 1}}, "apply only when a policy drives"),
         ({"first_episode": -1}, "first_episode must be >= 0, got -1"),
+        ({"miss_share": -0.1}, "miss_share must be a probability in [0, 1], got -0.1"),
+        ({"miss_share": 0.5, "miss_distance": 0.0}, "0.05] metres past the grasp point, got"),
+        ({"miss_share": 0.5, "miss_distance": 0.08}, "0.05] metres past the grasp point, got"),
+        ({"miss_share": 0.5, "policy_path": "x"}, "miss_share applies only when the expert drives"),
     ],
 )
 def test_bad_options_are_refused_before_recording(tmp_path: Path, kwargs, message) -> None:
