@@ -36,7 +36,7 @@ def test_quickstart_runs_end_to_end_and_resumes(tmp_path, libero_assets, capsys)
     args = [
         "--output-dir", str(out), "--demos", "2", "--demo-perturb", "d1", "--train-steps", "4",
         "--batch-size", "4", "--eval-episodes", "1", "--episode-length", "48",
-        "--assets-dir", str(libero_assets), "--eval-jobs", "2",
+        "--assets-dir", str(libero_assets), "--eval-jobs", "2", "--demo-miss-share", "1",
     ]  # fmt: skip
     assert main(args) == 0
     printed = capsys.readouterr().out
@@ -47,6 +47,10 @@ def test_quickstart_runs_end_to_end_and_resumes(tmp_path, libero_assets, capsys)
         assert (out / stage / ".complete.json").is_file(), stage
     data_marker = json.loads((out / "data" / ".complete.json").read_text())
     assert data_marker["action_noise"] == 0.3 and data_marker["n_saved"] == 2
+    # Both began with a missed approach; the marker says which expert recorded them.
+    assert data_marker["n_missed"] == 2 and data_marker["miss_share"] == 1.0
+    assert data_marker["expert_params"]["descent_cone"] == 9.0
+    assert "2 demonstrations saved (2 of them after a missed approach)" in printed
     # One unperturbed and one d1 demonstration, merged by LeRobot's own tool into data/.
     assert [part["level"] for part in data_marker["parts"]] == ["none", "d1"]
     from lerobot.datasets.lerobot_dataset import LeRobotDataset

@@ -518,6 +518,7 @@ def run_quickstart(config: QuickstartConfig) -> dict[str, float]:
                 )
         saved = sum(sm.n_saved for sm in summaries)
         failed = sum(sm.n_failed for sm in summaries)
+        missed = sum(sm.n_missed for sm in summaries)
         # A piece without a successful episode leaves no dataset; the rest merge in recording order.
         recorded = [folder for folder, sm in zip(piece_dirs, summaries, strict=True) if sm.n_saved > 0]
         recorded[0].rename(data)
@@ -532,8 +533,15 @@ def run_quickstart(config: QuickstartConfig) -> dict[str, float]:
             action_noise=config.demo_noise,
             action_noise_correlation=config.demo_noise_correlation,
             parts=[asdict(p) for p in parts],
+            expert_params=asdict(expert_params),
+            miss_share=config.demo_miss_share,
+            miss_distance=config.demo_miss_distance,
+            n_missed=missed,
         )
-        print(f"[data] {saved} demonstrations saved, {failed} failed expert episodes dropped")
+        print(
+            f"[data] {saved} demonstrations saved ({missed} of them after a missed approach), {failed} "
+            "failed expert episodes dropped"
+        )
 
     checkpoint = dirs["train"] / "checkpoints" / "last" / "pretrained_model"
 
