@@ -123,12 +123,13 @@ def test_noise_correlation_and_train_workers_reach_their_stages(tmp_path, monkey
     assert seen["action_noise"] == 0.2 and seen["action_noise_correlation"] == 0.9
     # The defaults: end-effector targets, and an expert that aims 2 cm below its grasp and release
     # points, descends inside a cone of slope 9 around the grasp point's vertical, lowers inside a
-    # funnel of slope 1.5 over the place point and opens within 2.5 cm of it.
+    # funnel of slope 1.5 over the place point and opens within 2.5 cm of it; a quarter of the
+    # demonstrations begin with a miss up to 3 cm past the can.
     assert seen["action_space"] == "eef_target"
     assert seen["expert_params"].release_lead == 0.02 and seen["expert_params"].grasp_lead == 0.02
     assert seen["expert_params"].descent_cone == 9.0
     assert seen["expert_params"].place_funnel == 1.5 and seen["expert_params"].release_radius == 0.025
-    assert seen["miss_share"] == 0.0 and seen["miss_distance"] == 0.03
+    assert seen["miss_share"] == 0.25 and seen["miss_distance"] == 0.03
     with pytest.raises(RecorderCalledError):
         main(
             [*argv, "--action-space", "delta", "--demo-release-lead", "0", "--demo-grasp-lead", "0.01"]

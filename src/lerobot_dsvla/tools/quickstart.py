@@ -10,7 +10,8 @@ Stages, each in its own folder under ``--output-dir`` and skipped when already c
    expert descends inside a cone over the object, aims 2 cm through its grasp and release
    points and comes down inside a funnel over the target, so the labels line the fingers up
    before the object's top, drive through, and say "down, then open" wherever over the target the
-   policy arrives;
+   policy arrives; a quarter of them begin with a deliberate miss onto the object's top, so they
+   also show the way back up from there;
 3. ``train/``     DS-VLA trained on them with ``lerobot-train``, executing each step as the temporal
    ensemble of its chunks; the expert's benchmark cells run beside it on the core it leaves free;
 4. ``benchmark/`` ``lerobot-dsvla-benchmark``: the trained policy and the expert, clean and under
@@ -77,7 +78,7 @@ class QuickstartConfig:
     demo_descent_cone: float = 9.0
     demo_place_funnel: float = 1.5
     demo_release_radius: float = 0.025
-    demo_miss_share: float = 0.0
+    demo_miss_share: float = 0.25
     demo_miss_distance: float = 0.03
     image_size: int = 64
     train_steps: int = 2000
