@@ -314,6 +314,13 @@ def test_demo_perturb_records_one_part_per_level_and_merges_them(tmp_path, monke
     assert main(["--output-dir", str(tmp_path / "bad"), "--demo-perturb", "d9"]) == 2
     assert "--demo-perturb takes distinct" in capsys.readouterr().err
     assert not (tmp_path / "bad").exists()
+    assert main(["--output-dir", str(tmp_path / "bad"), "--demo-miss-share", "1.5"]) == 2
+    assert "miss_share must be a probability in [0, 1], got 1.5" in capsys.readouterr().err
+    assert main(["--output-dir", str(tmp_path / "bad"), "--demo-miss-distance", "0.2"]) == 2
+    assert (
+        "miss_distance must be in (0, 0.05] metres past the grasp point, got 0.2" in capsys.readouterr().err
+    )
+    assert not (tmp_path / "bad").exists()
 
 
 @pytest.mark.slow

@@ -438,12 +438,13 @@ def run_quickstart(config: QuickstartConfig) -> dict[str, float]:
         Wall time in seconds of each stage run now (skipped stages are absent).
     """
     from lerobot_dsvla.benchmark.run import BenchmarkConfig, PolicySpec, run_benchmark
-    from lerobot_dsvla.tools.record import merge_datasets_into
+    from lerobot_dsvla.tools.record import check_miss_options, merge_datasets_into
     from lerobot_dsvla.tools.tiny_backbone import write_tiny_backbone
 
     dirs = config.stage_dirs
     parts = demo_parts(config.demos, config.demo_perturb)  # checked before any stage runs
     check_initial_states(config.demos, config.eval_episodes)
+    check_miss_options(config.demo_miss_share, config.demo_miss_distance)
     expert_params = ExpertParams(
         grasp_lead=config.demo_grasp_lead,
         release_lead=config.demo_release_lead,

@@ -192,6 +192,18 @@ def _replace_folder(new: Path, root: Path) -> None:
     shutil.rmtree(old)
 
 
+def check_miss_options(miss_share: float, miss_distance: float) -> None:
+    """Raise a ``ValueError`` naming the bad value unless ``miss_share`` is a probability and, with a
+    share above 0, ``miss_distance`` is in ``(0, MAX_MISS_DISTANCE]`` metres."""
+    if not np.isfinite(miss_share) or not 0 <= miss_share <= 1:
+        raise ValueError(f"miss_share must be a probability in [0, 1], got {miss_share!r}.")
+    if miss_share > 0 and not 0 < miss_distance <= MAX_MISS_DISTANCE:
+        raise ValueError(
+            f"miss_distance must be in (0, {MAX_MISS_DISTANCE}] metres past the grasp point, got "
+            f"{miss_distance!r}."
+        )
+
+
 def record_dataset(
     suite: str,
     task_ids: Sequence[int],
@@ -329,13 +341,7 @@ def record_dataset(
         raise ValueError(
             "expert_share and policy_overrides apply only when a policy drives: pass policy_path."
         )
-    if not np.isfinite(miss_share) or not 0 <= miss_share <= 1:
-        raise ValueError(f"miss_share must be a probability in [0, 1], got {miss_share!r}.")
-    if miss_share > 0 and not 0 < miss_distance <= MAX_MISS_DISTANCE:
-        raise ValueError(
-            f"miss_distance must be in (0, {MAX_MISS_DISTANCE}] metres past the grasp point, got "
-            f"{miss_distance!r}."
-        )
+    check_miss_options(miss_share, miss_distance)
     if miss_share > 0 and policy_path is not None:
         raise ValueError("miss_share applies only when the expert drives: leave out policy_path or it.")
     if policy_path is not None:
