@@ -44,6 +44,9 @@ class MissedApproach:
         distance: Metres past the first object's grasp point, horizontally, along the direction from
             the end effector's position at reset to that point.
 
+    Attributes:
+        miss_point: Where the miss aims its grasp (world metres), set by :meth:`reset`.
+
     Raises:
         ValueError: ``distance`` is not in ``(0, MAX_MISS_DISTANCE]``, or a goal predicate is not
             pick-and-place.
@@ -59,6 +62,7 @@ class MissedApproach:
         straight = replace(params, descent_cone=0.0, grasp_lead=0.0)
         self._expert = ScriptedExpert(goal_state, straight)
         self._driving = False
+        self.miss_point: np.ndarray | None = None
 
     @classmethod
     def from_env(cls, env: Any, params: ExpertParams, distance: float) -> MissedApproach:
@@ -82,7 +86,7 @@ class MissedApproach:
 
     @property
     def driving(self) -> bool:
-        """Whether the miss still drives (until its descent has ended)."""
+        """Whether the miss still drives (until the fingers are down at the object's top)."""
         return self._driving
 
     def act(self, raw_obs: dict[str, np.ndarray]) -> np.ndarray | None:
