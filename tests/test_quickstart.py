@@ -327,14 +327,17 @@ def test_demo_perturb_records_one_part_per_level_and_merges_them(tmp_path, monke
 @pytest.mark.libero
 def test_the_default_recipe_succeeds_clean(tmp_path, libero_assets):
     """The README's recipe at full size (40 demonstrations, 2000 steps, 10 held-out episodes), clean
-    only and without the expert's row: the tiny DS-VLA must succeed at least once. About 22 min on
-    2 CPU cores; the README states the range it lands in over four seeds."""
+    only and without the expert's row: the tiny DS-VLA must succeed in at least 6 of the 10 episodes,
+    what the recipe reaches on every seed measured (the README states the range). About 22 min on
+    2 CPU cores."""
     out = tmp_path / "quickstart"
     args = ["--output-dir", str(out), "--levels", "none", "--no-expert", "--assets-dir", str(libero_assets)]
     assert main(args) == 0
     cell = json.loads((out / "report" / "summary.json").read_text())["dsvla_tiny"]["none"]["libero_object"]
     assert cell["n_episodes"] == 10
-    assert cell["success_rate"] > 0.0, "the tiny DS-VLA failed every clean episode of the default recipe"
+    assert cell["success_rate"] >= 60.0, (
+        f"the tiny DS-VLA succeeded in {cell['success_rate']:.0f} % of the default recipe's clean episodes"
+    )
 
 
 @pytest.mark.libero
