@@ -82,7 +82,7 @@ class RecordSummary:
         episode_lengths: Frames of each saved episode.
         failures: ``(task_id, init_state)`` of each failed episode.
         kept_failed: Whether failed episodes were saved too.
-        n_missed: Episodes whose first approach was a deliberate miss (``miss_share``).
+        n_missed: Saved episodes whose first approach was a deliberate miss (``miss_share``).
     """
 
     n_saved: int
@@ -417,7 +417,6 @@ def record_dataset(
                         if miss_rng.random() < miss_share:
                             distance = miss_rng.uniform(0.5, 1.0) * miss_distance
                             miss = MissedApproach.from_env(base, expert_params, distance)
-                            summary.n_missed += 1
                     if actor is not None:
                         actor.reset()
                     frames: list[dict[str, Any]] = []
@@ -461,6 +460,7 @@ def record_dataset(
                             dataset.add_frame({**frame, "task": instruction})
                         dataset.save_episode()
                         summary.n_saved += 1
+                        summary.n_missed += miss is not None
                         summary.episode_lengths.append(len(frames))
                     if not success:
                         summary.n_failed += 1
