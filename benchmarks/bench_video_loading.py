@@ -50,11 +50,13 @@ def write_libero_video_dataset(
     length: int = 60,
     image_size: int = 128,
     repo_id: str = "local/libero_video",
+    use_videos: bool = True,
 ) -> Path:
     """A video-encoded LeRobotDataset v3 with the public LIBERO datasets' features.
 
     Camera frames are smooth moving gradients (so the encoder sees video-like content), the state and
-    actions smooth random walks.
+    actions smooth random walks. ``use_videos=False`` stores the frames as PNG images in the parquet
+    files instead, as ``lerobot-dsvla-record`` does by default.
     """
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
@@ -63,10 +65,10 @@ def write_libero_video_dataset(
     dataset = LeRobotDataset.create(
         repo_id=repo_id,
         fps=FPS,
-        features=dataset_features(image_size, use_videos=True),
+        features=dataset_features(image_size, use_videos=use_videos),
         root=root,
         robot_type="panda",
-        use_videos=True,
+        use_videos=use_videos,
     )
     rng = np.random.default_rng(0)
     yy, xx = np.mgrid[0:image_size, 0:image_size]

@@ -75,6 +75,35 @@ def test_column_queries_return_lerobot_results(dataset_root):
     assert first["observation.state_is_pad"][:-1].all()
 
 
+def test_column_views_are_made_once_per_reader_and_rebuilt_for_a_new_dataset(dataset_root, monkeypatch):
+    import datasets
+
+    fps = 20
+    delta = {"observation.state": [i / fps for i in range(-15, 1)], "action": [i / fps for i in range(8)]}
+    dataset = LeRobotDataset("local/libero_like", root=dataset_root, delta_timestamps=delta)
+    made: list[list[str]] = []
+    select_columns = datasets.Dataset.select_columns
+
+    def counting(self, column_names, *args, **kwargs):
+        made.append(list(column_names))
+        return select_columns(self, column_names, *args, **kwargs)
+
+    monkeypatch.setattr(datasets.Dataset, "select_columns", counting)
+    first = dataset[5]
+    assert sorted(map(tuple, made)) == [("action",), ("observation.state",)]
+    for index in (6, 19, 30):
+        dataset[index]
+    assert len(made) == 2  # the views of the first query serve every later one
+    # A reloaded dataset (LeRobot reloads hf_dataset after recording) gets views of its own.
+    reader = dataset.reader
+    reader.hf_dataset = reader._load_hf_dataset()
+    again = dataset[5]
+    assert len(made) == 4
+    for key, value in first.items():
+        if isinstance(value, torch.Tensor):
+            assert torch.equal(again[key], value), key
+
+
 def test_column_queries_only_for_readers_with_per_key_history(dataset_root, tmp_path):
     from lerobot.policies.act.configuration_act import ACTConfig
 

@@ -73,14 +73,40 @@ def reads_per_key_history(reader: Any) -> bool:
     return len(per_observation_key) > 1
 
 
+_COLUMN_VIEWS_ATTR = "_lerobot_dsvla_column_views"
+
+
+def column_view(reader: Any, key: str) -> Any:
+    """A one-column view of ``reader.hf_dataset``, made once per reader and key.
+
+    ``select_columns`` is a schema projection (no data is copied), but building one fingerprints
+    and deep-copies the dataset's metadata: about 3 ms, paid four times per sample when it was
+    made per query, more than the query itself. The views are rebuilt when the reader's dataset
+    or its transform changes (LeRobot reloads ``hf_dataset`` after recording new episodes). A
+    view keeps the dataset's transform (``hf_transform_to_torch`` works column by column), so its
+    rows are those of a full-row query, restricted to the key.
+    """
+    dataset = reader.hf_dataset
+    transform = dataset.format["format_kwargs"].get("transform")
+    cached = reader.__dict__.get(_COLUMN_VIEWS_ATTR)
+    if cached is None or cached[0] is not dataset or cached[1] is not transform:
+        cached = (dataset, transform, {})
+        reader.__dict__[_COLUMN_VIEWS_ATTR] = cached
+    views = cached[2]
+    if key not in views:
+        views[key] = dataset.select_columns([key])
+    return views[key]
+
+
 def _query_hf_dataset_by_column(self: Any, query_indices: dict[str, list[int]]) -> dict:
     """LeRobot's ``DatasetReader._query_hf_dataset``, reading only the queried column.
 
     The stock version indexes ``hf_dataset[key][rows]``, which decodes every column of those rows,
     images included, to return one of them: for a 16-step state history on an image dataset that
-    is 48 PNG decodes per sample for nothing (measured here: 22.7 ms against 3.0 ms per query with
-    ``select_columns``). Same rows, same tensors; video keys are skipped as before. Readers without
-    per-key delta indices (:func:`reads_per_key_history`) run LeRobot's own query.
+    is 48 PNG decodes per sample for nothing. Here each key is read through a one-column view of
+    the dataset (:func:`column_view`), kept for the reader's life, so only that column is decoded.
+    Same rows, same tensors; video keys are skipped as before. Readers without per-key delta
+    indices (:func:`reads_per_key_history`) run LeRobot's own query.
     """
     if not reads_per_key_history(self):
         return getattr(_query_hf_dataset_by_column, _ORIGINAL_ATTR)(self, query_indices)
@@ -96,7 +122,7 @@ def _query_hf_dataset_by_column(self: Any, query_indices: dict[str, list[int]]) 
             if self._absolute_to_relative_idx is None
             else [self._absolute_to_relative_idx[i] for i in q_idx]
         )
-        result[key] = torch.stack(self.hf_dataset.select_columns([key])[rows][key])
+        result[key] = torch.stack(column_view(self, key)[rows][key])
     return result
 
 
