@@ -3,6 +3,7 @@ backbone writer's folder rules, precision that trains, and training from a video
 
 from __future__ import annotations
 
+import argparse
 import contextlib
 import importlib.util
 import io
@@ -262,3 +263,23 @@ def test_train_from_a_video_dataset(video_dataset, backbone, tmp_path):
     result = train_tiny(backbone, video_dataset, "local/libero_video", out, batch_size=2)
     assert result.returncode == 0, result.stdout[-3000:] + result.stderr[-3000:]
     assert (out / "checkpoints" / "last" / "pretrained_model" / "model.safetensors").is_file()
+
+
+def test_image_loading_benchmark_compares_the_three_queries_on_equal_items(tmp_path, capsys):
+    bench = load_benchmark("bench_image_loading")
+    args = argparse.Namespace(
+        episodes=2, length=30, image_size=32, samples=12, seed=0, root=tmp_path / "images", json=False
+    )
+    result = bench.run(args)
+    assert result["identical"] is True
+    assert result["frames"] == 60 and result["samples"] == 12
+    assert set(result["ms_per_sample"]) == {"lerobot", "view per query", "cached views"}
+    assert all(ms > 0 for ms in result["ms_per_sample"].values())
+    out = capsys.readouterr().out
+    assert "| cached views |" in out and "every item identical to LeRobot's: True" in out
+    # The plugin's hook is back in place after the run.
+    from lerobot.datasets.dataset_reader import DatasetReader
+
+    from lerobot_dsvla.data import _query_hf_dataset_by_column
+
+    assert DatasetReader._query_hf_dataset is _query_hf_dataset_by_column

@@ -131,6 +131,35 @@ def test_eef_target_actions_move_the_arm_as_the_deltas_they_stand_for(libero_ass
     assert np.linalg.norm(paths["delta"][-1] - paths["delta"][0]) > 0.01  # the arm did move
 
 
+def test_blank_cameras_keep_the_observation_layout_and_the_physics(libero_assets):
+    """Same episode twice, rendering and with blank cameras: same states, black frames of the same shape."""
+    from lerobot_dsvla.envs.rendering import blank_camera_images
+    from lerobot_dsvla.experts import ScriptedExpert, raw_observation
+
+    runs = {}
+    for blank in (False, True):
+        _, vec_env = make_env("libero_object", "d2")
+        env = vec_env.envs[0]
+        try:
+            obs, _ = env.reset(seed=1000)
+            if blank:
+                assert blank_camera_images(env) == 2  # agentview and the wrist camera
+                assert blank_camera_images(env) == 0  # already blank
+            expert = ScriptedExpert.from_env(env)
+            path = []
+            for _ in range(25):  # through d2's window, the expert driving
+                obs, _, _, _, _ = env.step(expert.act(raw_observation(env)))
+                path.append(obs["robot_state"]["eef"]["pos"].copy())
+            runs[blank] = (np.array(path), obs["pixels"])
+        finally:
+            vec_env.close()
+    np.testing.assert_array_equal(runs[True][0], runs[False][0])
+    for camera in ("image", "image2"):
+        rendered, blank = runs[False][1][camera], runs[True][1][camera]
+        assert blank.shape == rendered.shape == (64, 64, 3) and blank.dtype == rendered.dtype
+        assert not blank.any() and rendered.any()
+
+
 def test_async_vector_env_gives_paired_per_episode_perturbations(libero_assets):
     config = LiberoPerturbedEnvConfig(
         task="libero_object",

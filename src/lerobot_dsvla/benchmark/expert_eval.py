@@ -38,6 +38,7 @@ def evaluate_expert(env_cfg: Any, n_episodes: int, seed: int, output_dir: Path) 
     Returns:
         The eval info dict (``per_task``, ``per_group``, ``overall``), as lerobot-eval writes it.
     """
+    from lerobot_dsvla.envs.rendering import blank_camera_images
     from lerobot_dsvla.experts import ScriptedExpert, raw_observation
 
     start = time.perf_counter()
@@ -50,6 +51,8 @@ def evaluate_expert(env_cfg: Any, n_episodes: int, seed: int, output_dir: Path) 
             successes, rewards = [], []
             for episode in range(n_episodes):
                 env.reset(seed=seed + episode)
+                # The expert never looks at the cameras: skip their renders (a reset may rebuild them).
+                blank_camera_images(env)
                 expert = ScriptedExpert.from_env(env)
                 success, total = False, 0.0
                 for _ in range(horizon):
