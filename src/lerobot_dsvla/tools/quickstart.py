@@ -64,7 +64,7 @@ EEF_TARGET_EXECUTION: dict[str, Any] = {"n_action_steps": 1, "temporal_ensemble_
 
 @dataclass
 class QuickstartConfig:
-    """Sizes and recipe of the quickstart; the defaults take about 30 minutes on 2 CPU cores."""
+    """Sizes and recipe of the quickstart; the defaults take about 27 minutes on 2 CPU cores."""
 
     output_dir: Path
     suite: str = "libero_object"
