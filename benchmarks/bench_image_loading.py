@@ -40,19 +40,9 @@ REPO_ID = "local/libero_images"
 
 def view_per_query(reader: Any, query_indices: dict[str, list[int]]) -> dict:
     """The plugin's previous query: a fresh one-column view for every key of every query."""
-    import torch
+    from lerobot_dsvla.data import query_columns
 
-    result: dict = {}
-    for key, q_idx in query_indices.items():
-        if key in reader._meta.video_keys:
-            continue
-        rows = (
-            q_idx
-            if reader._absolute_to_relative_idx is None
-            else [reader._absolute_to_relative_idx[i] for i in q_idx]
-        )
-        result[key] = torch.stack(reader.hf_dataset.select_columns([key])[rows][key])
-    return result
+    return query_columns(reader, query_indices, view=lambda r, key: r.hf_dataset.select_columns([key]))
 
 
 def same_items(a: dict, b: dict) -> bool:

@@ -98,6 +98,34 @@ def column_view(reader: Any, key: str) -> Any:
     return views[key]
 
 
+def query_columns(
+    reader: Any, query_indices: dict[str, list[int]], view: Callable[[Any, str], Any] = column_view
+) -> dict:
+    """The rows ``query_indices`` names, per non-video key, each read through ``view(reader, key)``.
+
+    Args:
+        reader: A LeRobot ``DatasetReader``.
+        query_indices: Absolute row indices per key (LeRobot's ``_get_query_indices``).
+        view: The dataset that serves a key's rows; :func:`column_view` by default.
+
+    Returns:
+        ``{key: stacked tensor}``, as LeRobot's ``_query_hf_dataset`` returns it.
+    """
+    import torch
+
+    result: dict = {}
+    for key, q_idx in query_indices.items():
+        if key in reader._meta.video_keys:
+            continue
+        rows = (
+            q_idx
+            if reader._absolute_to_relative_idx is None
+            else [reader._absolute_to_relative_idx[i] for i in q_idx]
+        )
+        result[key] = torch.stack(view(reader, key)[rows][key])
+    return result
+
+
 def _query_hf_dataset_by_column(self: Any, query_indices: dict[str, list[int]]) -> dict:
     """LeRobot's ``DatasetReader._query_hf_dataset``, reading only the queried column.
 
@@ -110,20 +138,7 @@ def _query_hf_dataset_by_column(self: Any, query_indices: dict[str, list[int]]) 
     """
     if not reads_per_key_history(self):
         return getattr(_query_hf_dataset_by_column, _ORIGINAL_ATTR)(self, query_indices)
-
-    import torch
-
-    result: dict = {}
-    for key, q_idx in query_indices.items():
-        if key in self._meta.video_keys:
-            continue
-        rows = (
-            q_idx
-            if self._absolute_to_relative_idx is None
-            else [self._absolute_to_relative_idx[i] for i in q_idx]
-        )
-        result[key] = torch.stack(column_view(self, key)[rows][key])
-    return result
+    return query_columns(self, query_indices)
 
 
 def install_column_queries() -> None:
