@@ -56,7 +56,7 @@ def same_items(a: dict, b: dict) -> bool:
 
 def run(args: argparse.Namespace) -> dict[str, Any]:
     from lerobot.datasets.dataset_reader import DatasetReader
-    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset, LeRobotDatasetMetadata
 
     import lerobot_dsvla  # noqa: F401 - installs the hooks
     from lerobot_dsvla.data import _ORIGINAL_ATTR
@@ -67,8 +67,8 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
             write_libero_video_dataset(
                 root, args.episodes, args.length, args.image_size, repo_id=REPO_ID, use_videos=False
             )
-        probe = LeRobotDataset(REPO_ID, root=root)
-        delta = delta_timestamps("dsvla", probe.fps, list(probe.meta.features))
+        meta = LeRobotDatasetMetadata(REPO_ID, root=root)  # fps and features, without loading the data
+        delta = delta_timestamps("dsvla", meta.fps, list(meta.features))
         dataset = LeRobotDataset(REPO_ID, root=root, delta_timestamps=delta)
         hook = DatasetReader._query_hf_dataset
         queries = {
